@@ -1,0 +1,470 @@
+"""Board poses, and the seeded generator that places boards around the mirror.
+
+A :class:`Pose` maps board coordinates to camera coordinates, ``X = R P + t``, with
+``R`` given as a Rodrigues vector ``rvec`` and ``t`` as ``tvec`` in millimetres (OpenCV's
+convention). The board frame is :mod:`spherecat.board`'s; its printed face is the -z
+side, so for a board seen in the mirror ``R[:, 2]`` points away from the mirror.
+
+How :func:`generate_poses` works
+--------------------------------
+Geometry of the mirror's image. Seen from the camera centre O (the origin), the
+sphere (centre c, radius r) fills a cone around the unit axis ``ĉ = c/|c|`` whose
+half-angle is the limb angle ``β = asin(r/|c|)``. A viewing ray at angle ``α`` from ``ĉ``
+sits at the *radial fraction* ``α/β`` of the mirror's image: 0 at the mirror's image
+centre, 1 on its silhouette. This criterion needs no pixels, so it holds as it is for
+an off-axis mirror and for a distorted lens. The *azimuth* of a ray is its angle around
+``ĉ``, measured from the camera's x axis (image right) towards its y axis (image down).
+
+Placing one view. For view k of n the generator:
+
+1. draws a target viewing ray at azimuth ``φ`` inside the k-th of n equal sectors (a
+   random rotation of the sectors is drawn once), and radial fraction in
+   ``TARGET_RADIAL`` = [0.2, 0.75];
+2. projects that ray to a pixel with the camera and back-projects the pixel with
+   ``rig.backproject``, which gives the reflection point S and the reflected ray P;
+3. puts the centre of the corner grid at ``S + D P``, where D is drawn from the view's
+   stratum of ``distance`` (a Latin-hypercube split of the range over the views);
+4. turns the board to face back along the ray (printed face towards the mirror,
+   ``R[:, 2] = P``), then tilts its normal by an angle drawn from the view's stratum
+   of [0, ``max_tilt_deg``] about a random axis perpendicular to P;
+5. turns it in its plane so that its y axis points as far down the image as it can,
+   then by a random angle of up to ``IN_PLANE_SPREAD_DEG`` either way, capped so that
+   ``R[1, 1] >= CANONICAL_MIN`` (the board orientation convention, see the project
+   context: the 8x6 board is 180-degree symmetric and the detector keeps canonical
+   poses);
+6. checks every constraint below, and keeps the first candidate that meets them all.
+
+Candidates are drawn and checked in batches of ``BATCH`` with numpy. For the first
+``STRATIFIED_BATCHES`` batches D and the tilt stay inside the view's strata; later
+batches draw them from the whole range, so a stratum that no board can occupy at this
+azimuth does not stop the generation. The azimuth sector is always kept: the views go
+around the mirror, in order. After ``MAX_BATCHES`` batches without a success,
+:class:`PoseGenerationError` says which view failed and which constraint rejected
+most candidates. Everything derives from ``numpy.random.default_rng(seed)``; the same
+rig, board and arguments give the same poses.
+
+Constraints (all must hold):
+
+- every inner corner and every outer square corner of the checker area
+  (``board.checker_boundary``) is VISIBLE under ``rig.project``;
+- all those points image inside the image, ``IMAGE_MARGIN_PX`` pixels in from its
+  edges (so the whole pattern, outer squares included, is in the picture);
+- every inner corner's reflection point has radial fraction <= ``max_radial`` (0.8);
+- the shortest imaged side between adjacent inner corners (``board.square_edges``) is
+  >= ``min_edge_px`` (6 px: detectors find such squares almost always);
+- the whole board outline, white border included, stays out of the cone from O
+  tangent to the mirror, widened by ``MIRROR_CLEARANCE_MM`` of radius. Every camera ray
+  that sees the mirror lies in that cone, so the board never blocks the camera's view
+  of the mirror; the ball lies inside the cone too, so the board cannot touch the
+  mirror. The test is exact: the outline's radial projection onto the unit sphere is a
+  spherical polygon, and its angular distance from ``ĉ`` (zero if the axis ray meets
+  the board) must exceed the widened limb angle;
+- the printed face looks at the mirror: ``(S_k - X_k) · (-R[:, 2]) > 0`` for every
+  point above. The board is planar, so a reflection path S_k -> X_k then meets the board
+  only at X_k: the board cannot block its own reflection paths;
+- the board outline keeps ``CAMERA_CLEARANCE_MM`` from the camera centre (the lens);
+- canonical orientation, ``R[1, 1] >= CANONICAL_MIN`` (0.25).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+import spherecat as sc
+from spherecat.board import Board
+
+#: Radial fractions (of the limb angle) of the target rays.
+TARGET_RADIAL = (0.2, 0.75)
+#: Largest random in-plane turn away from "board y axis down the image", degrees.
+IN_PLANE_SPREAD_DEG = 60.0
+#: The canonical-orientation margin: R[1, 1] of every generated pose is at least this.
+CANONICAL_MIN = 0.25
+#: Corners and the pattern's outer corners stay this far inside the image, px.
+IMAGE_MARGIN_PX = 3.0
+#: Radius added to the mirror for the camera's tangent cone, mm.
+MIRROR_CLEARANCE_MM = 2.0
+#: Smallest distance from the camera centre to the board, mm.
+CAMERA_CLEARANCE_MM = 25.0
+#: Candidates per batch, batches kept inside the strata, and batches before giving up.
+BATCH = 32
+STRATIFIED_BATCHES = 4
+MAX_BATCHES = 60
+
+
+class PoseGenerationError(ValueError):
+    """No pose meeting every constraint was found for a view within the attempt budget."""
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """A board pose: Rodrigues ``rvec`` (rad) and ``tvec`` (mm), board -> camera.
+
+    Raises ValueError naming the argument when either is not 3 finite numbers.
+    """
+
+    rvec: np.ndarray
+    tvec: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("rvec", "tvec"):
+            value = np.array(getattr(self, name), dtype=np.float64)
+            if value.shape != (3,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_matrix(cls, R: Any, t: Any) -> Pose:
+        """The pose with rotation matrix ``R`` (3, 3) and translation ``t`` (3,), mm."""
+        R = np.asarray(R, dtype=np.float64)
+        if R.shape != (3, 3):
+            raise ValueError(f"R: expected shape (3, 3), got {R.shape}")
+        return cls(Rotation.from_matrix(R).as_rotvec(), t)
+
+    @cached_property
+    def R(self) -> np.ndarray:
+        """(3, 3) rotation matrix, board -> camera."""
+        R = Rotation.from_rotvec(self.rvec.copy()).as_matrix()
+        R.setflags(write=False)
+        return R
+
+    def transform(self, points: Any) -> np.ndarray:
+        """Board-frame points (..., 3) -> camera-frame points (..., 3), mm."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim == 0 or points.shape[-1] != 3:
+            raise ValueError(f"points: expected shape (..., 3), got {points.shape}")
+        return points @ self.R.T + self.tvec
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Pose):
+            return NotImplemented
+        return bool(np.array_equal(self.rvec, other.rvec) and np.array_equal(self.tvec, other.tvec))
+
+    def __hash__(self) -> int:
+        return hash((self.rvec.tobytes(), self.tvec.tobytes()))
+
+    def __repr__(self) -> str:
+        return f"Pose(rvec={self.rvec.tolist()}, tvec={self.tvec.tolist()})"
+
+
+@dataclass(frozen=True)
+class PoseMetrics:
+    """Per-pose measurements, arrays of shape (n_poses,), for checks and reports.
+
+    - visible: every inner corner and checker-boundary point is VISIBLE;
+    - in_image: all of them image at least ``IMAGE_MARGIN_PX`` inside the image;
+    - max_radial: largest radial fraction (angle from the mirror axis over the limb
+      angle) of the inner corners' reflection points;
+    - min_edge_px: shortest imaged side between adjacent inner corners, px (NaN where
+      a corner is not visible);
+    - faces_mirror: the printed face looks at every reflection point;
+    - cone_gap_deg: angular distance of the board outline from the mirror axis minus
+      the limb angle of the mirror widened by ``MIRROR_CLEARANCE_MM`` (> 0: the board
+      is clear of the camera's view of the mirror);
+    - camera_distance: distance of the board outline from the camera centre, mm;
+    - canonical: R[1, 1];
+    - distance: board centre to its own reflection point, mm (NaN if not visible);
+    - tilt_deg: angle between the board normal R[:, 2] and the reflected ray that
+      reaches the board centre, degrees;
+    - azimuth_deg: azimuth of the centre's reflection point around the mirror axis,
+      in [0, 360), from image right towards image down;
+    - radial: radial fraction of the centre's reflection point.
+    """
+
+    visible: np.ndarray
+    in_image: np.ndarray
+    max_radial: np.ndarray
+    min_edge_px: np.ndarray
+    faces_mirror: np.ndarray
+    cone_gap_deg: np.ndarray
+    camera_distance: np.ndarray
+    canonical: np.ndarray
+    distance: np.ndarray
+    tilt_deg: np.ndarray
+    azimuth_deg: np.ndarray
+    radial: np.ndarray
+
+
+class _MirrorFrame:
+    """The mirror's axis ĉ, limb angle and an azimuth basis (e1, e2) perpendicular to ĉ."""
+
+    def __init__(self, mirror: Any):
+        center = np.asarray(mirror.center, dtype=np.float64)
+        radius = float(mirror.radius)
+        dist = float(np.linalg.norm(center))
+        self.axis = center / dist
+        self.limb = math.asin(radius / dist)
+        self.limb_clear = math.asin(min(1.0, (radius + MIRROR_CLEARANCE_MM) / dist))
+        ref = np.array([1.0, 0.0, 0.0]) if abs(self.axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = ref - (ref @ self.axis) * self.axis
+        self.e1 = e1 / np.linalg.norm(e1)
+        self.e2 = np.cross(self.axis, self.e1)
+
+    def angle(self, directions: np.ndarray) -> np.ndarray:
+        """Angle (rad) between directions (..., 3) and the axis."""
+        cross = np.linalg.norm(np.cross(directions, self.axis), axis=-1)
+        return np.arctan2(cross, directions @ self.axis)
+
+    def azimuth(self, directions: np.ndarray) -> np.ndarray:
+        return np.arctan2(directions @ self.e2, directions @ self.e1) % (2 * np.pi)
+
+    def ray(self, radial: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
+        """Unit viewing directions (..., 3) at radial fraction and azimuth (rad)."""
+        a = radial * self.limb
+        around = np.cos(azimuth)[..., None] * self.e1 + np.sin(azimuth)[..., None] * self.e2
+        return np.cos(a)[..., None] * self.axis + np.sin(a)[..., None] * around
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _cone_gap(frame: _MirrorFrame, polygon: np.ndarray, R: np.ndarray, t: np.ndarray,
+              board_polygon: np.ndarray) -> np.ndarray:
+    """Angular distance (rad) of convex planar polygons (B, V, 3) from the mirror axis.
+
+    Zero when the axis ray from O meets the polygon; otherwise the smallest distance to
+    the great-circle arcs onto which the edges project radially.
+    """
+    a = _unit(polygon)
+    b = np.roll(a, -1, axis=-2)
+    m = np.cross(a, b)
+    m_norm = np.linalg.norm(m, axis=-1)
+    ends = np.minimum(frame.angle(a), frame.angle(b))
+    safe = m_norm > 1e-12
+    m_hat = m / np.where(safe, m_norm, 1.0)[..., None]
+    c_dot_m = m_hat @ frame.axis
+    q = frame.axis - c_dot_m[..., None] * m_hat
+    q_norm = np.linalg.norm(q, axis=-1)
+    q_hat = q / np.where(q_norm > 1e-12, q_norm, 1.0)[..., None]
+    on_arc = (
+        safe
+        & (q_norm > 1e-12)
+        & (np.einsum("...i,...i->...", np.cross(a, q_hat), m_hat) >= 0)
+        & (np.einsum("...i,...i->...", np.cross(q_hat, b), m_hat) >= 0)
+    )
+    edge = np.where(on_arc, np.arcsin(np.clip(np.abs(c_dot_m), 0.0, 1.0)), ends)
+    gap = edge.min(axis=-1)
+
+    # Does the axis ray O + s ĉ (s > 0) cross the board rectangle?
+    normal = R[..., :, 2]
+    denom = normal @ frame.axis
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.einsum("...i,...i->...", normal, t) / denom
+    hit = s[..., None] * frame.axis - t
+    local = np.einsum("...ji,...j->...i", R, hit)
+    lo, hi = board_polygon.min(axis=0), board_polygon.max(axis=0)
+    inside = (
+        (np.abs(denom) > 1e-12) & (s > 0)
+        & np.all((local[..., :2] >= lo[:2]) & (local[..., :2] <= hi[:2]), axis=-1)
+    )
+    return np.where(inside, 0.0, gap)
+
+
+def _point_polygon_distance(R: np.ndarray, t: np.ndarray, rect: np.ndarray) -> np.ndarray:
+    """Distance (mm) from the camera centre to board rectangles placed by (R, t), (B,)."""
+    local = np.einsum("...ji,...j->...i", R, -t)
+    lo, hi = rect.min(axis=0), rect.max(axis=0)
+    closest = np.clip(local, lo, hi)
+    return np.linalg.norm(local - closest, axis=-1)
+
+
+def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+    """Constraint measurements for poses (R (B, 3, 3), t (B, 3)); see PoseMetrics."""
+    frame = _MirrorFrame(rig.mirror)
+    camera = rig.camera
+    board_pts = np.concatenate([board.points, board.checker_boundary, board.center[None]])
+    n = board.n
+    pts = np.einsum("bij,nj->bni", R, board_pts) + t[:, None, :]
+    proj = rig.project(pts)
+    status = np.asarray(proj.status)
+    pixels = np.asarray(proj.pixels)
+    refl = np.asarray(proj.reflection)
+    visible_pt = status == int(sc.Status.VISIBLE)
+    pattern = slice(0, -1)
+    visible = np.all(visible_pt[:, pattern], axis=-1)
+
+    width, height = camera.size
+    u, v = pixels[..., 0], pixels[..., 1]
+    with np.errstate(invalid="ignore"):
+        inside = (
+            (u >= -0.5 + IMAGE_MARGIN_PX) & (u <= width - 0.5 - IMAGE_MARGIN_PX)
+            & (v >= -0.5 + IMAGE_MARGIN_PX) & (v <= height - 0.5 - IMAGE_MARGIN_PX)
+        )
+    in_image = np.all(inside[:, pattern], axis=-1)
+
+    radial_pt = frame.angle(refl) / frame.limb
+    max_radial = np.max(radial_pt[:, :n], axis=-1)
+    edges = board.square_edges
+    edge_px = np.linalg.norm(pixels[:, edges[:, 0]] - pixels[:, edges[:, 1]], axis=-1)
+    min_edge = np.min(edge_px, axis=-1)
+
+    normal = R[..., :, 2]
+    with np.errstate(invalid="ignore"):
+        facing = np.einsum("bni,bi->bn", refl - pts, -normal) > 0
+    faces = np.all(facing[:, pattern], axis=-1)
+
+    outline = np.einsum("bij,nj->bni", R, board.outline) + t[:, None, :]
+    cone_gap = _cone_gap(frame, outline, R, t, board.outline) - frame.limb_clear
+    cam_dist = _point_polygon_distance(R, t, board.outline)
+
+    centre, centre_refl = pts[:, -1], refl[:, -1]
+    ray = centre - centre_refl
+    distance = np.linalg.norm(ray, axis=-1)
+    with np.errstate(invalid="ignore"):
+        cos_tilt = np.einsum("bi,bi->b", ray, normal) / distance
+    return {
+        "visible": visible,
+        "in_image": in_image,
+        "max_radial": max_radial,
+        "min_edge_px": min_edge,
+        "faces_mirror": faces,
+        "cone_gap_deg": np.degrees(cone_gap),
+        "camera_distance": cam_dist,
+        "canonical": R[:, 1, 1],
+        "distance": distance,
+        "tilt_deg": np.degrees(np.arccos(np.clip(cos_tilt, -1.0, 1.0))),
+        "azimuth_deg": np.degrees(frame.azimuth(centre_refl)),
+        "radial": radial_pt[:, -1],
+    }
+
+
+def pose_metrics(rig: Any, board: Board, poses: list[Pose] | tuple[Pose, ...]) -> PoseMetrics:
+    """Measure the generator's constraints and the diversity figures of ``poses``."""
+    if not poses:
+        raise ValueError("poses: expected at least one pose")
+    R = np.stack([p.R for p in poses])
+    t = np.stack([p.tvec for p in poses])
+    return PoseMetrics(**_metrics(rig, board, R, t))
+
+
+def _failures(m: dict[str, np.ndarray], max_radial: float, min_edge_px: float) -> dict[str, np.ndarray]:
+    """Per-constraint rejection masks, in the order the constraints are documented."""
+    with np.errstate(invalid="ignore"):
+        return {
+            "corners not all visible": ~m["visible"],
+            "board not inside the image": ~m["in_image"],
+            f"corners beyond {max_radial:g} of the mirror's image radius": ~(m["max_radial"] <= max_radial),
+            f"imaged squares smaller than {min_edge_px:g} px": ~(m["min_edge_px"] >= min_edge_px),
+            "board blocks the camera's view of the mirror": ~(m["cone_gap_deg"] > 0),
+            "board does not face the mirror": ~m["faces_mirror"],
+            "board too close to the camera": ~(m["camera_distance"] >= CAMERA_CLEARANCE_MM),
+            "not canonical": ~(m["canonical"] >= CANONICAL_MIN),
+        }
+
+
+def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Generator,
+                azimuth: tuple[float, float], distance: tuple[float, float],
+                tilt: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """BATCH candidate poses (rvec (B, 3), R (B, 3, 3), t (B, 3)); NaN where the ray misses."""
+    phi = rng.uniform(*azimuth, BATCH)
+    radial = rng.uniform(*TARGET_RADIAL, BATCH)
+    dist = rng.uniform(*distance, BATCH)
+    tau = np.radians(rng.uniform(*tilt, BATCH))
+    psi = rng.uniform(0.0, 2 * np.pi, BATCH)
+    spread = rng.uniform(-1.0, 1.0, BATCH)
+
+    pixels = rig.camera.project(frame.ray(radial, phi))
+    rays = rig.backproject(pixels)
+    S = np.where(np.asarray(rays.valid)[:, None], np.asarray(rays.origin), np.nan)
+    P = np.asarray(rays.direction)
+
+    # A random unit vector w perpendicular to P; tilting P towards w by tau.
+    helper = np.where(np.abs(P[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u1 = _unit(np.cross(P, helper))
+    u2 = np.cross(P, u1)
+    w = np.cos(psi)[:, None] * u1 + np.sin(psi)[:, None] * u2
+    z = np.cos(tau)[:, None] * P + np.sin(tau)[:, None] * w
+
+    # Board y axis: the image's down direction projected onto the board plane, then
+    # turned by delta about z; R[1, 1] = h cos(delta) >= CANONICAL_MIN by the cap.
+    down = np.array([0.0, 1.0, 0.0])
+    y0 = down - z[:, 1:2] * z
+    h = np.linalg.norm(y0, axis=-1)
+    y0 = y0 / np.where(h > 0, h, 1.0)[:, None]
+    with np.errstate(invalid="ignore"):
+        cap = np.arccos(np.clip(CANONICAL_MIN / h, -1.0, 1.0))
+    delta = spread * np.minimum(np.radians(IN_PLANE_SPREAD_DEG), cap)
+    y = np.cos(delta)[:, None] * y0 + np.sin(delta)[:, None] * np.cross(z, y0)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], axis=-1)
+    # Round-trip through the Rodrigues vector, so the checked pose is the stored one.
+    finite = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(S), axis=1)
+    rvec = Rotation.from_matrix(np.where(finite[:, None, None], R, np.eye(3))).as_rotvec()
+    R = np.where(finite[:, None, None], Rotation.from_rotvec(rvec).as_matrix(), np.nan)
+    t = S + dist[:, None] * P - R @ board.center
+    return rvec, R, t
+
+
+def generate_poses(
+    rig: Any,
+    board: Board,
+    count: int,
+    seed: int,
+    distance: tuple[float, float] = (150.0, 450.0),
+    max_tilt_deg: float = 45.0,
+    *,
+    max_radial: float = 0.8,
+    min_edge_px: float = 6.0,
+) -> list[Pose]:
+    """``count`` seeded board poses around the mirror that meet every constraint.
+
+    ``distance`` (mm) bounds the distance from the board centre to its reflection point,
+    ``max_tilt_deg`` the tilt of the board normal away from the reflected ray. See the
+    module docstring for the method and the constraints. Deterministic in ``seed``.
+    Raises ValueError for bad arguments and PoseGenerationError when a view cannot be
+    placed within ``MAX_BATCHES * BATCH`` candidates.
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count: must be an integer >= 1, got {count!r}")
+    near, far = (float(d) for d in distance)
+    if not (0 < near <= far and math.isfinite(far)):
+        raise ValueError(f"distance: expected (near, far) with 0 < near <= far, got {distance!r}")
+    if not 0 <= max_tilt_deg < 90:
+        raise ValueError(f"max_tilt_deg: must be in [0, 90), got {max_tilt_deg!r}")
+
+    rng = np.random.default_rng(seed)
+    frame = _MirrorFrame(rig.mirror)
+    sector = 2 * np.pi / count
+    offset = rng.uniform(0.0, sector)
+    d_strata = rng.permutation(count)
+    tilt_strata = rng.permutation(count)
+    poses = []
+    for k in range(count):
+        azimuth = (offset + k * sector, offset + (k + 1) * sector)
+        d_step = (far - near) / count
+        d_stratum = (near + d_strata[k] * d_step, near + (d_strata[k] + 1) * d_step)
+        t_step = max_tilt_deg / count
+        t_stratum = (tilt_strata[k] * t_step, (tilt_strata[k] + 1) * t_step)
+        rejected: Counter[str] = Counter()
+        for batch in range(MAX_BATCHES):
+            strict = batch < STRATIFIED_BATCHES
+            rvec, R, t = _candidates(
+                rig, board, frame, rng, azimuth,
+                d_stratum if strict else (near, far),
+                t_stratum if strict else (0.0, max_tilt_deg),
+            )
+            failures = _failures(_metrics(rig, board, R, t), max_radial, min_edge_px)
+            bad = np.zeros(BATCH, dtype=bool)
+            for reason, mask in failures.items():
+                rejected[reason] += int(np.count_nonzero(mask & ~bad))
+                bad |= mask
+            good = np.flatnonzero(~bad)
+            if good.size:
+                poses.append(Pose(rvec[good[0]], t[good[0]]))
+                break
+        else:
+            reason, times = rejected.most_common(1)[0]
+            raise PoseGenerationError(
+                f"could not place view {k + 1} of {count} (azimuth {np.degrees(azimuth[0]):.0f}-"
+                f"{np.degrees(azimuth[1]):.0f} deg around the mirror) in {MAX_BATCHES * BATCH} tries;"
+                f" the most frequent rejection ({times} times): {reason}"
+            )
+    return poses
