@@ -12,7 +12,9 @@ import importlib
 import sys
 
 # command -> (module, one-line help), in the order of the pipeline.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "render": ("spherecat.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,654 @@
+"""Render a scene's views with Mitsuba 3: photoreal chessboards reflected in the mirror.
+
+``spherecat render SCENE --out DIR`` renders every view of a scene file into DIR
+(layout in :mod:`spherecat.truth`): per view a camera-model PNG, the linear EXR and a
+record; then the contact sheet and truth.json. A killed run restarted with the same
+command keeps the views whose record matches (same scene content and settings) and
+renders the rest. Every file is written atomically.
+
+World frame and units
+---------------------
+Millimetres, with the axes of the OpenCV camera frame (x right, y down, z forward) and
+the origin moved to the mirror's centre: ``world = camera - mirror.center``. Single
+precision then spends its digits near the sphere, where the reflection happens.
+
+Geometry (exact to well under 0.005 px)
+--------------------------------------
+- The sensor (plugin ``spherecat_opencv``, llvm variants) maps a film sample at
+  OpenCV pixel (u, v) to the ray of ``Camera.unproject``: full K (fx != fy, skew) and
+  OpenCV distortion, undistorted by Newton's method in float64 inside the kernel.
+  Mitsuba's pixel i covers [i, i + 1], so u = x_film - 0.5.
+- The integrator (plugin ``spherecat_mirror``) intersects camera rays with the mirror in
+  float64 and continues the reflected ray on the exact reflected line, starting a
+  little along it (Mitsuba's spawn_ray offsets along the normal, which shifts the line);
+  the mirror's reflectance (aluminium: Mitsuba's conductor 'Al', about 0.9; or ideal)
+  weighs what Mitsuba's ``direct`` integrator returns along that line (the board lit by
+  one emitter sample, or the environment: no caustic paths, so no fireflies).
+- Box reconstruction filter and a multijitter sampler: a pixel is the area average of
+  the scene, with stratified samples.
+- scalar_rgb (no usable LLVM) cannot run Python plugins at speed; it renders with the
+  built-in ``perspective`` sensor and ``path`` integrator (max depth 3). That needs
+  fx = fy, no skew and no distortion (otherwise the Python sensor is used, very slowly)
+  and keeps Mitsuba's spawn offset, about 0.001 px in this frame.
+
+Measured (tests/test_render.py and the scenes in scenes/): rays through the true corner
+pixels, traced and reflected by Mitsuba, pass within 3e-4 mm of the 3D corners (1.3e-4
+px); corners located in ideal 256-spp renders from the rendered edges agree with the
+forward projection to 0.003-0.004 px RMS (sampling noise; the mean offset is < 3e-4 px).
+
+Scene content
+-------------
+The board is a rectangle covering the checkers and the white border, with a two-sided
+diffuse BSDF and a nearest-neighbour bitmap (square edges on texel edges). The square
+touching the board's origin corner, board (x, y) in [-square, 0]^2, is black; white
+reflects ``WHITE``, black ``BLACK``. Light: a gradient environment (ceiling bright, floor
+dark, so the mirror shows a plausible room) and a point lamp on the segment from the board
+centre to its reflection point (``LAMP_AT`` of the way), on the mirror side, as bright
+as puts the board's brightest point at ``LAMP_IRRADIANCE``; it leaves a gentle gradient.
+``render.board_emitter = true`` replaces all that by a board that emits the same
+pattern (facing the mirror) in a black world: the exact geometry reference.
+
+Speed
+-----
+Only the board's footprint is rendered at the scene's spp: the forward projection of
+the board (border included) plus ``render.margin_px``, as a film crop window. Outside
+it a view is the scene without the board (mirror and environment), rendered once per
+run at ``BACKGROUND_SPP``; a view whose board the camera also sees directly gets its
+own full-frame pass at ``CONTEXT_SPP`` instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+import spherecat
+from spherecat import atomic, llvm, truth
+from spherecat import sensor as camera_model
+
+#: Bump when a change alters rendered pixels: finished views of older runs are redone.
+RENDER_VERSION = 1
+#: Samples per pixel of the frame without the board, rendered once per run: the image
+#: outside every board crop.
+BACKGROUND_SPP = 16
+#: Samples per pixel of a view's own full-frame pass, used instead of the background
+#: when the camera sees the board directly.
+CONTEXT_SPP = 4
+#: Diffuse reflectance of the white and black squares.
+WHITE = 0.8
+BLACK = 0.04
+#: Environment radiance straight up (camera -y) and straight down (+y).
+ENV_UP, ENV_DOWN = 0.5, 0.08
+#: Largest lamp irradiance on the board (radiance units times pi): white peaks near 0.95.
+LAMP_IRRADIANCE = 2.8
+#: The lamp sits this far along the segment from the board centre to its reflection point.
+LAMP_AT = 0.8
+#: Mirror rays continue from this far along the reflected line, in mirror radii.
+CONTINUE_AT = 0.01
+#: Newton steps of the sensor's undistortion (quadratic convergence from the distorted
+#: point; pixels that have not converged get no ray).
+NEWTON_ITERATIONS = 12
+#: Board outline samples per side for the footprint.
+FOOTPRINT_SAMPLES = 64
+_TEXELS_MAX = 64
+
+
+# ---------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One rendered view: its index, id, wall time (s), crop (x, y, width, height) in
+    pixels or None (no board in the image), and whether it was kept from an earlier run."""
+
+    index: int
+    id: str
+    time_s: float
+    crop: tuple[int, int, int, int] | None
+    resumed: bool
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """What :func:`render_scene` produced. Times in seconds: ``background_time_s`` for
+    the board-free frame (0 when every view was kept), ``time_s`` for the whole call."""
+
+    out_dir: Path
+    variant: str
+    views: tuple[ViewRender, ...]
+    truth_file: Path
+    contact_sheet: Path
+    background_time_s: float
+    time_s: float
+
+
+# ------------------------------------------------------------------- variant, plugins
+
+_registered: set[str] = set()
+
+
+def use_variant(requested: str = "auto") -> str:
+    """Choose (see :func:`spherecat.llvm.choose_variant`), set and return the variant,
+    registering spherecat's plugins for it."""
+    variant = llvm.choose_variant(requested)
+    # mitsuba is imported in functions only: the libLLVM must be chosen before it runs
+    import mitsuba as mi
+
+    mi.set_variant(variant)
+    if variant not in _registered:
+        _register_plugins()
+        _registered.add(variant)
+    return variant
+
+
+def _register_plugins() -> None:
+    import drjit as dr
+    import mitsuba as mi
+
+    class OpenCVSensor(mi.Sensor):
+        """Rays of an OpenCV camera (K with skew, distortion k1 k2 p1 p2 k3).
+
+        Properties: fx, fy, cx, cy, skew, k1, k2, p1, p2, k3 (pixels, OpenCV convention),
+        fold_r2 (squared undistorted radius of the distortion fold: beyond it the model
+        has no ray, as in Camera.unproject) and the centre ox, oy, oz (world, mm);
+        directions are world = camera axes.
+        """
+
+        def __init__(self, props):
+            super().__init__(props)
+            names = ("fx", "fy", "cx", "cy", "skew", "k1", "k2", "p1", "p2", "k3")
+            self.k = {n: float(props.get(n, 0.0)) for n in names}
+            self.origin = [float(props.get(n)) for n in ("ox", "oy", "oz")]
+            self.fold_r2 = float(props.get("fold_r2", 1e30))
+
+        def _undistort(self, xd, yd):
+            k = self.k
+            x, y = mi.Float64(xd), mi.Float64(yd)
+            for _ in range(NEWTON_ITERATIONS):
+                x2, y2, xy = x * x, y * y, x * y
+                r2 = x2 + y2
+                radial = 1.0 + r2 * (k["k1"] + r2 * (k["k2"] + r2 * k["k3"]))
+                slope = k["k1"] + r2 * (2.0 * k["k2"] + 3.0 * r2 * k["k3"])
+                ex = x * radial + 2.0 * k["p1"] * xy + k["p2"] * (r2 + 2.0 * x2) - xd
+                ey = y * radial + k["p1"] * (r2 + 2.0 * y2) + 2.0 * k["p2"] * xy - yd
+                a = radial + 2.0 * slope * x2 + 2.0 * k["p1"] * y + 6.0 * k["p2"] * x
+                b = 2.0 * slope * xy + 2.0 * k["p1"] * x + 2.0 * k["p2"] * y
+                d = radial + 2.0 * slope * y2 + 6.0 * k["p1"] * y + 2.0 * k["p2"] * x
+                det = a * d - b * b
+                x, y = x - (d * ex - b * ey) / det, y - (a * ey - b * ex) / det
+            ok = (det > 0) & (x * x + y * y < self.fold_r2) & (dr.abs(ex) < 1e-12) & (dr.abs(ey) < 1e-12)
+            # beyond the distortion fold there is no ray: a finite dummy with weight 0
+            return dr.select(ok, x, 0.0), dr.select(ok, y, 0.0), ok
+
+        def sample_ray(self, time_, sample1, sample2, sample3, active=True):
+            film = self.film()
+            offset, size = film.crop_offset(), film.crop_size()
+            k = self.k
+            u = mi.Float64(sample2.x) * size[0] + (offset[0] - 0.5)
+            v = mi.Float64(sample2.y) * size[1] + (offset[1] - 0.5)
+            yd = (v - k["cy"]) / k["fy"]
+            xd = (u - k["cx"] - k["skew"] * yd) / k["fx"]
+            if any(k[n] != 0.0 for n in ("k1", "k2", "p1", "p2", "k3")):
+                x, y, ok = self._undistort(xd, yd)
+            else:
+                x, y, ok = xd, yd, mi.Bool(True)
+            direction = mi.Vector3f(dr.normalize(mi.Vector3d(x, y, 1.0)))
+            wavelengths, weight = self.sample_wavelengths(dr.zeros(mi.SurfaceInteraction3f), sample1, active)
+            ray = mi.Ray3f(mi.Point3f(*self.origin), direction, time_, wavelengths)
+            return ray, dr.select(ok & active, weight, 0.0)
+
+        def sample_ray_differential(self, time_, sample1, sample2, sample3, active=True):
+            ray, weight = self.sample_ray(time_, sample1, sample2, sample3, active)
+            return mi.RayDifferential3f(ray), weight
+
+        def to_string(self):
+            return f"OpenCVSensor[{self.k}, origin={self.origin}]"
+
+    class MirrorIntegrator(mi.SamplingIntegrator):
+        """Camera ray -> exact reflection on the sphere at the origin -> ``direct``.
+
+        Property: radius (mm) of the sphere centred at the world origin. What the
+        reflected (or missed) ray sees is shaded by Mitsuba's direct integrator: the
+        emission it meets, plus direct light at the board from one emitter sample.
+        """
+
+        def __init__(self, props):
+            super().__init__(props)
+            self.radius = float(props.get("radius"))
+            self.inner = mi.load_dict({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0})
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            si = scene.ray_intersect(mi.Ray3f(ray), active)
+            bsdf = si.bsdf(ray)
+            on_mirror = active & si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Delta)
+            _, weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(on_mirror),
+                                    sampler.next_2d(on_mirror), on_mirror)
+            o, d = mi.Vector3d(ray.o), mi.Vector3d(ray.d)
+            b = dr.dot(o, d)
+            t = -b - dr.sqrt(dr.maximum(b * b - (dr.dot(o, o) - self.radius * self.radius), 0.0))
+            normal = (o + t * d) / self.radius
+            reflected = d - 2.0 * dr.dot(d, normal) * normal
+            start = o + t * d + reflected * (CONTINUE_AT * self.radius)
+            next_ray = mi.Ray3f(dr.select(on_mirror, mi.Point3f(start), ray.o),
+                                dr.select(on_mirror, mi.Vector3f(reflected), ray.d), ray.time, ray.wavelengths)
+            radiance, valid, _ = self.inner.sample(scene, sampler, mi.RayDifferential3f(next_ray), medium, active)
+            return dr.select(on_mirror, weight * radiance, radiance), valid, []
+
+    mi.register_sensor("spherecat_opencv", lambda props: OpenCVSensor(props))
+    mi.register_integrator("spherecat_mirror", lambda props: MirrorIntegrator(props))
+
+
+def is_pinhole(camera) -> bool:
+    """True when Mitsuba's perspective sensor reproduces ``camera`` exactly."""
+    K = camera.K
+    return bool(K[0, 0] == K[1, 1] and K[0, 1] == 0.0 and not np.any(camera.dist))
+
+
+# -------------------------------------------------------------------------- footprint
+
+
+def board_samples(board, n: int = FOOTPRINT_SAMPLES) -> np.ndarray:
+    """(n*n, 3) board-frame points on a grid spanning the outline, edges included."""
+    x0, y0 = board.outline[0, :2]
+    x1, y1 = board.outline[2, :2]
+    gx, gy = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+    return np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=-1)
+
+
+def board_footprint(rig, board, pose, margin_px: int) -> tuple[int, int, int, int] | None:
+    """Crop window (x, y, width, height), whole pixels, holding the board's mirror image.
+
+    The board (border included) is sampled on a grid and forward projected; the
+    bounding box of the valid pixels, grown by ``margin_px`` and clipped to the image.
+    None when no part of the board is visible in the mirror.
+    """
+    proj = rig.project(pose.transform(board_samples(board)))
+    pixels = np.asarray(proj.pixels)[np.asarray(proj.valid, dtype=bool)]
+    pixels = pixels[np.all(np.isfinite(pixels), axis=-1)]
+    width, height = rig.camera.width, rig.camera.height
+    if pixels.size == 0:
+        return None
+    lo = np.floor(pixels.min(axis=0)).astype(int) - margin_px
+    hi = np.ceil(pixels.max(axis=0)).astype(int) + margin_px
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [width - 1, height - 1])
+    if np.any(hi < lo):
+        return None
+    return int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+
+
+# ---------------------------------------------------------------------- scene content
+
+
+def _texture_grid(board) -> tuple[int, int]:
+    """(texels per square, border texels): square edges fall on texel edges, and a
+    border that is not a multiple of 1/64 square is rounded to one."""
+    for n in range(1, _TEXELS_MAX + 1):
+        if abs(board.border * n - round(board.border * n)) < 1e-9:
+            break
+    return n, int(round(board.border * n))
+
+
+def rendered_outline(board) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) board-frame extent of the rendered board, mm: the outline with
+    the border as the texture has it (see :func:`board_texture`)."""
+    n, b = _texture_grid(board)
+    border = board.square * b / n
+    s = board.square
+    return -s - border, -s - border, board.cols * s + border, board.rows * s + border
+
+
+def board_texture(board) -> np.ndarray:
+    """(rows, cols) float32 reflectance map of the board, row 0 at board y = y0 of
+    :func:`rendered_outline`, column 0 at its x0.
+
+    The square touching the board origin's corner, board (x, y) in [-square, 0]^2, is
+    BLACK; squares alternate; the border is WHITE.
+    """
+    n, b = _texture_grid(board)
+    sq_x, sq_y = board.cols + 1, board.rows + 1
+    iy, ix = np.mgrid[0:sq_y * n, 0:sq_x * n] // n
+    checker = np.where((ix + iy) % 2 == 0, BLACK, WHITE)
+    tex = np.full((sq_y * n + 2 * b, sq_x * n + 2 * b), WHITE)
+    tex[b:b + sq_y * n, b:b + sq_x * n] = checker
+    return tex.astype(np.float32)
+
+
+def _environment(height: int = 64, width: int = 128) -> np.ndarray:
+    """Lat-long map for Mitsuba's envmap (row 0 looks along its local +y = world down)."""
+    cos_down = np.cos((np.arange(height) + 0.5) / height * np.pi)
+    radiance = 0.5 * (ENV_UP + ENV_DOWN) - 0.5 * (ENV_UP - ENV_DOWN) * cos_down
+    return np.repeat(np.repeat(radiance[:, None, None], width, axis=1), 3, axis=2).astype(np.float32)
+
+
+def _board_transform(board, pose, mirror_center: np.ndarray) -> np.ndarray:
+    """4x4 rectangle local [-1, 1]^2 -> world, mm, with the rectangle's normal (the side
+    an area emitter lights) facing the mirror."""
+    x0, y0, x1, y1 = rendered_outline(board)
+    R, t = pose.R, np.asarray(pose.tvec, dtype=np.float64)
+    centre_cam = R @ np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]) + t
+    face = 1.0 if np.dot(R[:, 2], mirror_center - centre_cam) > 0 else -1.0
+    local = np.diag([(x1 - x0) / 2, (y1 - y0) / 2, face, 1.0])
+    local[:2, 3] = (x0 + x1) / 2, (y0 + y1) / 2
+    to_cam = np.eye(4)
+    to_cam[:3, :3], to_cam[:3, 3] = R, t - mirror_center
+    return to_cam @ local
+
+
+def _lamp(scene, pose) -> tuple[np.ndarray, float]:
+    """World position and intensity of the lamp for one view.
+
+    The intensity puts the brightest lamp irradiance on the board at LAMP_IRRADIANCE,
+    so that no view saturates near the lamp and none is left dim.
+    """
+    board, mirror = scene.board, scene.mirror
+    centre = pose.transform(board.center)
+    reflection = np.asarray(scene.rig.project(centre).reflection, dtype=np.float64)
+    if not np.all(np.isfinite(reflection)):
+        reflection = mirror.center + mirror.radius * (centre - mirror.center) / np.linalg.norm(centre - mirror.center)
+    position = centre + LAMP_AT * (reflection - centre)
+    points = pose.transform(board_samples(board, 9))
+    to_lamp = position - points
+    distance = np.linalg.norm(to_lamp, axis=-1)
+    cosine = np.abs(to_lamp @ pose.R[:, 2]) / distance
+    return position - mirror.center, LAMP_IRRADIANCE / float(np.max(cosine / distance**2))
+
+
+def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int, int] | None = None,
+               integrator: bool = True) -> dict:
+    """The Mitsuba scene dictionary of one view (see the module docstring).
+
+    ``crop`` is the film crop window (x, y, width, height) or None for the full frame.
+    ``pose`` None leaves the board (and its lamp) out: the background of every view.
+    With ``integrator=False`` the scene is only geometry and sensor, for ray queries.
+    """
+    import mitsuba as mi
+
+    cam, mirror, board = scene.camera, scene.mirror, scene.board
+    settings = scene.render
+    center = np.asarray(mirror.center, dtype=np.float64)
+    film = {"type": "hdrfilm", "width": cam.width, "height": cam.height, "rfilter": {"type": "box"},
+            "pixel_format": "luminance" if "_mono" in variant else "rgb", "component_format": "float32",
+            "sample_border": False}
+    if crop is not None:
+        film.update(crop_offset_x=crop[0], crop_offset_y=crop[1], crop_width=crop[2], crop_height=crop[3])
+    sampler = {"type": "multijitter", "sample_count": int(spp)}
+    llvm_variant = variant.startswith("llvm")
+    K, dist = cam.K, cam.dist
+    if llvm_variant or not is_pinhole(cam):
+        sensor = {"type": "spherecat_opencv", "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                  "skew": K[0, 1], "k1": dist[0], "k2": dist[1], "p1": dist[2], "p2": dist[3], "k3": dist[4],
+                  "fold_r2": min(cam.fold_radius**2, 1e30), "ox": -center[0], "oy": -center[1], "oz": -center[2]}
+    else:
+        # Mitsuba's camera frame is x left, y up: flip both against OpenCV's.
+        to_world = np.diag([-1.0, -1.0, 1.0, 1.0])
+        to_world[:3, 3] = -center
+        sensor = {"type": "perspective", "fov_axis": "x",
+                  "fov": math.degrees(2.0 * math.atan(cam.width / (2.0 * K[0, 0]))),
+                  "principal_point_offset_x": 0.5 - (K[0, 2] + 0.5) / cam.width,
+                  "principal_point_offset_y": 0.5 - (K[1, 2] + 0.5) / cam.height,
+                  "near_clip": 1.0, "far_clip": 1e7, "to_world": mi.ScalarTransform4f(to_world.tolist())}
+    sensor.update(film=film, sampler=sampler)
+
+    mirror_bsdf = {"type": "conductor", "material": "Al" if settings.mirror == "aluminium" else "none"}
+    out = {"type": "scene", "sensor": sensor,
+           "mirror": {"type": "sphere", "radius": float(mirror.radius), "bsdf": mirror_bsdf}}
+    if not settings.board_emitter:
+        out["environment"] = {"type": "envmap", "bitmap": mi.Bitmap(_environment())}
+    if pose is not None:
+        texture = {"type": "bitmap", "bitmap": mi.Bitmap(board_texture(board)), "filter_type": "nearest",
+                   "raw": True, "wrap_mode": "clamp"}
+        board_shape = {"type": "rectangle",
+                       "to_world": mi.ScalarTransform4f(_board_transform(board, pose, center).tolist())}
+        if settings.board_emitter:
+            board_shape["bsdf"] = {"type": "diffuse", "reflectance": 0.0}
+            board_shape["emitter"] = {"type": "area", "radiance": texture}
+        else:
+            board_shape["bsdf"] = {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": texture}}
+            lamp_position, intensity = _lamp(scene, pose)
+            out["lamp"] = {"type": "point", "position": lamp_position.tolist(),
+                           "intensity": {"type": "rgb", "value": [intensity] * 3}}
+        out["board"] = board_shape
+    if integrator:
+        if llvm_variant:
+            out["integrator"] = {"type": "spherecat_mirror", "radius": float(mirror.radius)}
+        else:
+            out["integrator"] = {"type": "path", "max_depth": 3}
+    return out
+
+
+# -------------------------------------------------------------------------- rendering
+
+
+def board_directly_visible(scene, pose) -> bool:
+    """True when the camera sees part of the board itself, not only its reflection:
+    a board sample in front of the camera, inside the image and not behind the mirror."""
+    points = pose.transform(board_samples(scene.board))
+    pixels = scene.camera.project(points)
+    seen = np.all(np.isfinite(pixels), axis=-1) & scene.camera.in_image(pixels) & (points[:, 2] > 0)
+    if not np.any(seen):
+        return False
+    # the segment from the camera centre to the point misses the ball, or reaches the
+    # point before the ball
+    c, r = np.asarray(scene.mirror.center), scene.mirror.radius
+    length = np.linalg.norm(points, axis=-1)
+    u = points / length[:, None]
+    along = u @ c
+    miss = along**2 - (c @ c - r * r)
+    near = along - np.sqrt(np.maximum(miss, 0.0))
+    clear = (miss <= 0) | (near <= 0) | (near >= length)
+    return bool(np.any(seen & clear))
+
+
+def _seed(scene, stream: int) -> int:
+    return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
+
+
+def render_background(scene, *, variant: str, spp: int = BACKGROUND_SPP) -> np.ndarray:
+    """(H, W, C) float32 linear frame without the board: the mirror and the environment
+    (black for an emissive board). Outside a view's crop this is that view's image,
+    unless the board is directly visible (see :func:`board_directly_visible`)."""
+    import mitsuba as mi
+
+    full = mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp))
+    return np.array(mi.render(full, spp=spp, seed=_seed(scene, 0)), dtype=np.float32)
+
+
+def render_view(scene, index: int, *, variant: str, spp: int | None = None,
+                background: np.ndarray | None = None) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
+    """Render view ``index``: (H, W, C) float32 linear image (C = 3 for RGB variants,
+    1 for mono), and the crop window used.
+
+    The board's footprint is rendered at ``spp`` (the scene's by default) and pasted into
+    ``background`` (from :func:`render_background`). Without one, or when the board is
+    directly visible, the rest of the frame is rendered for this view at CONTEXT_SPP.
+    """
+    import mitsuba as mi
+
+    spp = scene.render.spp if spp is None else int(spp)
+    pose = scene.poses[index]
+    crop = board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
+    if background is None or board_directly_visible(scene, pose):
+        full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=CONTEXT_SPP))
+        image = np.array(mi.render(full, spp=CONTEXT_SPP, seed=_seed(scene, 2 * index + 1)), dtype=np.float32)
+    else:
+        image = np.array(background, dtype=np.float32, copy=True)
+    if crop is not None:
+        part = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp, crop=crop))
+        x, y, w, h = crop
+        image[y:y + h, x:x + w] = np.array(mi.render(part, spp=spp, seed=_seed(scene, 2 * index + 2)),
+                                           dtype=np.float32)
+    return image, crop
+
+
+def view_hash(scene, index: int, variant: str) -> str:
+    """Hash of everything that determines view ``index``'s files."""
+    cam, mirror, board, pose = scene.camera, scene.mirror, scene.board, scene.poses[index]
+    content = {
+        "version": RENDER_VERSION, "spherecat": spherecat.__version__, "variant": variant,
+        "camera": [cam.K.tolist(), cam.dist.tolist(), cam.width, cam.height],
+        "mirror": [mirror.center.tolist(), mirror.radius],
+        "board": [board.cols, board.rows, board.square, board.border],
+        "pose": [pose.rvec.tolist(), pose.tvec.tolist()], "seed": scene.seed, "index": index,
+        "render": dataclasses.asdict(scene.render), "sensor": dataclasses.asdict(scene.sensor),
+        "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
+    }
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def _finished(out_dir: Path, index: int, digest: str) -> dict | None:
+    record_path = out_dir / truth.record_name(index)
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("hash") != digest:
+        return None
+    if not (out_dir / truth.image_name(index)).is_file() or not (out_dir / truth.exr_name(index)).is_file():
+        return None
+    return record
+
+
+def contact_sheet(images: list[np.ndarray], labels: list[str], tile_width: int = 320) -> np.ndarray:
+    """All views tiled in one 8-bit grey image, each labelled in its top-left corner."""
+    if not images:
+        return np.zeros((1, 1), np.uint8)
+    h, w = images[0].shape[:2]
+    tile_w = min(tile_width, w)
+    tile_h = max(1, round(h * tile_w / w))
+    cols = max(1, math.ceil(math.sqrt(len(images) * tile_h / tile_w)))
+    rows = math.ceil(len(images) / cols)
+    gap = 4
+    sheet = np.full((rows * (tile_h + gap) + gap, cols * (tile_w + gap) + gap), 32, np.uint8)
+    for k, (img, label) in enumerate(zip(images, labels)):
+        grey = (img >> 8).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
+        tile = cv2.resize(grey, (tile_w, tile_h), interpolation=cv2.INTER_AREA)
+        cv2.putText(tile, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 0, 3, cv2.LINE_AA)
+        cv2.putText(tile, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 255, 1, cv2.LINE_AA)
+        r, c = divmod(k, cols)
+        y, x = gap + r * (tile_h + gap), gap + c * (tile_w + gap)
+        sheet[y:y + tile_h, x:x + tile_w] = tile
+    return sheet
+
+
+def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderResult:
+    """Render ``scene``'s views into ``out_dir`` (created if needed), resuming.
+
+    ``views`` selects view indices (default: all); truth.json and the contact sheet then
+    cover the selected views. A view whose record matches its hash (scene content,
+    settings, variant) and whose PNG and EXR exist is kept; temporary files left by a
+    killed run are removed. With ``progress``, a tqdm bar and one line per view (time,
+    crop) go to stderr. One run per folder at a time.
+    """
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    indices = list(range(len(scene.poses))) if views is None else [int(i) for i in views]
+    for i in indices:
+        if not 0 <= i < len(scene.poses):
+            raise ValueError(f"views: index {i} is out of range for {len(scene.poses)} views")
+    variant = use_variant(scene.render.variant)
+    # temporary files of a killed run (see spherecat.atomic); one run per folder at a time
+    for pattern in (".view_*.tmp", f".{truth.TRUTH_FILE}.*.tmp", f".{truth.CONTACT_SHEET}.*.tmp"):
+        for stale in out_dir.glob(pattern):
+            stale.unlink(missing_ok=True)
+
+    done: list[ViewRender] = []
+    background, background_time = None, 0.0
+    bar = tqdm(indices, desc=f"render {scene.name}", unit="view", disable=not progress, file=sys.stderr)
+    for i in bar:
+        digest = view_hash(scene, i, variant)
+        record = _finished(out_dir, i, digest)
+        if record is not None:
+            crop = tuple(record["crop"]) if record.get("crop") else None
+            done.append(ViewRender(i, truth.view_id(i), float(record["time_s"]), crop, True))
+            if progress:
+                tqdm.write(f"{truth.view_id(i)}: kept from an earlier run", file=sys.stderr)
+            continue
+        if background is None:
+            t0 = time.perf_counter()
+            background = render_background(scene, variant=variant)
+            background_time = time.perf_counter() - t0
+            if progress:
+                tqdm.write(f"background (the scene without the board): {background_time:.1f} s, "
+                           f"{BACKGROUND_SPP} spp", file=sys.stderr)
+        t0 = time.perf_counter()
+        image, crop = render_view(scene, i, variant=variant, background=background)
+        dn = camera_model.apply_sensor(image, scene.sensor, camera_model.view_rng(scene.seed, i))
+        atomic.write_exr(out_dir / truth.exr_name(i), image)
+        atomic.write_png(out_dir / truth.image_name(i), dn)
+        elapsed = time.perf_counter() - t0
+        atomic.write_json(out_dir / truth.record_name(i), {
+            "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
+            "spp": scene.render.spp, "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
+            "variant": variant})
+        done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
+        if progress:
+            where = "no board in the image" if crop is None else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})"
+            tqdm.write(f"{truth.view_id(i)}: {elapsed:.1f} s, {where}, {scene.render.spp} spp", file=sys.stderr)
+    bar.close()
+
+    images = [cv2.imread(str(out_dir / truth.image_name(v.index)), cv2.IMREAD_UNCHANGED) for v in done]
+    sheet_path = atomic.write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
+    view_truths = [dataclasses.replace(truth.view_truth(scene.rig, scene.board, scene.poses[v.index], v.index),
+                                       render_time_s=v.time_s) for v in done]
+    truth_path = truth.write_truth(out_dir, scene, view_truths, variant=variant)
+    total = time.perf_counter() - start
+    if progress:
+        print(f"rendered {len(done)} views of {scene.name} into {out_dir} in {total:.1f} s ({variant})",
+              file=sys.stderr)
+    return RenderResult(out_dir, variant, tuple(done), truth_path, sheet_path, background_time, total)
+
+
+# -------------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``spherecat render``."""
+    parser.add_argument("scene", metavar="SCENE", help="scene file (TOML), e.g. scenes/paper.toml")
+    parser.add_argument("--out", metavar="DIR", required=True, help="output folder (created; resumed if it exists)")
+    parser.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides render.spp)")
+    parser.add_argument("--variant", default=None,
+                        help='Mitsuba variant (overrides render.variant; "auto" picks llvm_ad_rgb when it can)')
+    parser.add_argument("--views", type=int, nargs="+", default=None, metavar="I", help="render only these views")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or per-view lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``spherecat render``: 0 on success, 2 for a bad scene or argument (nothing rendered)."""
+    from spherecat.scene import SceneError, load_scene
+
+    overrides = {}
+    if args.spp is not None:
+        overrides["render.spp"] = args.spp
+    if args.variant is not None:
+        overrides["render.variant"] = args.variant
+    try:
+        scene = load_scene(args.scene, overrides=overrides)
+        if args.views is not None:
+            bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
+            if bad:
+                raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
+    except (SceneError, ValueError) as exc:
+        print(f"spherecat render: {exc}", file=sys.stderr)
+        return 2
+    try:
+        use_variant(scene.render.variant)
+    except ImportError as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"spherecat render: {args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}",
+              file=sys.stderr)
+        return 2
+    render_scene(scene, args.out, progress=not args.quiet, views=args.views)
+    return 0

@@ -1,0 +1,485 @@
+"""Mitsuba rendering (spherecat.render) against independent references.
+
+- Geometry: Mitsuba's own ray tracing (scene.ray_intersect) of rays through the
+  ground-truth corner pixels, reflected at Mitsuba's hit, must pass through the 3D
+  corners and land on them on Mitsuba's board.
+- Sensor: the plugin's rays against Camera.unproject (full K, skew, distortion), and
+  the built-in perspective set-up of the scalar fallback likewise.
+- Photometry: corners located in an ideal render by fitting the rendered checker edges
+  (no chessboard detector, no model beyond placing the scan lines) against corners_px.
+- Outputs, resume after a SIGKILL, atomic writes, the CLI's error path and the LLVM
+  fallback.
+
+Renders are small crops at moderate spp, to keep the file well under two minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+
+import cv2
+import mitsuba as mi
+import numpy as np
+import pytest
+from scipy import optimize
+from scipy.spatial.transform import Rotation
+
+from spherecat import atomic, llvm, render, truth
+from spherecat.scene import load_scene, scene_from_dict
+from spherecat.view import Pose
+
+
+def _scene(**changes):
+    """A small scene: off-centre small mirror, fx != fy, skew and distortion."""
+    data = {
+        "name": "test_render", "seed": 5,
+        "camera": {"width": 800, "height": 600, "fx": 4000.0, "fy": 4030.0, "cx": 407.3, "cy": 296.1,
+                   "skew": 1.5, "dist": [-0.05, 0.02, 0.0005, -0.0003, 0.0], "sensor": {"model": "ideal"}},
+        "mirror": {"center": [3.0, -2.0, 500.0], "radius": 25.0},
+        "board": {"cols": 8, "rows": 5, "square": 20.0},
+        "views": {"count": 3, "distance": [100.0, 160.0], "max_tilt_deg": 30.0},
+        "render": {"spp": 16, "board_emitter": True, "mirror": "ideal"},
+    }
+    for dotted, value in changes.items():
+        table = data
+        *parts, last = dotted.split(".")
+        for part in parts:
+            table = table.setdefault(part, {})
+        table[last] = value
+    return scene_from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def variant():
+    return render.use_variant("auto")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return _scene()
+
+
+# ---------------------------------------------------------------------------- sensor
+
+
+def _sensor_directions(mi_scene, pixels, crop, size):
+    """World directions of the rays the scene's sensor generates at OpenCV pixels."""
+    x0, y0, w, h = crop if crop is not None else (0, 0, *size)
+    pos = np.stack([(pixels[:, 0] + 0.5 - x0) / w, (pixels[:, 1] + 0.5 - y0) / h], axis=-1)
+    n = len(pixels)
+    ray, weight = mi_scene.sensors()[0].sample_ray(
+        mi.Float(np.zeros(n)), mi.Float(np.zeros(n)), mi.Point2f(pos[:, 0], pos[:, 1]),
+        mi.Point2f(np.full(n, 0.5), np.full(n, 0.5)))
+    origin = np.array(ray.o, dtype=np.float64).T
+    d = np.array(ray.d, dtype=np.float64).T
+    return origin, d / np.linalg.norm(d, axis=-1, keepdims=True), np.array(weight, dtype=np.float64).T
+
+
+def _angle_px(a, b, f):
+    """Angle between unit vectors, in pixels of focal length f."""
+    return f * np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0))
+
+
+def test_sensor_rays_match_camera_unproject(variant, scene):
+    cam = scene.camera
+    rng = np.random.default_rng(0)
+    pixels = rng.uniform([-0.5, -0.5], [cam.width - 0.5, cam.height - 0.5], (2000, 2))
+    crop = (101, 57, 333, 222)
+    inside = pixels[(pixels[:, 0] >= 101 - 0.5) & (pixels[:, 0] < 101 + 333 - 0.5)
+                    & (pixels[:, 1] >= 57 - 0.5) & (pixels[:, 1] < 57 + 222 - 0.5)]
+    expected, valid = cam.unproject(inside)
+    assert valid.all()
+    mi_scene = mi.load_dict(render.scene_dict(scene, scene.poses[0], variant=variant, spp=1, crop=crop,
+                                              integrator=False))
+    origin, d, weight = _sensor_directions(mi_scene, inside, crop, cam.size)
+    # the camera centre sits at -mirror.center in the world frame (float32)
+    np.testing.assert_allclose(origin, np.broadcast_to(-scene.mirror.center, origin.shape), atol=2e-5)
+    assert np.all(weight == 1.0)
+    assert _angle_px(d, expected, cam.K[0, 0]).max() < 2e-4
+
+
+def test_perspective_setup_of_the_scalar_fallback(variant):
+    """Without LLVM a pinhole camera uses Mitsuba's perspective sensor: it must agree
+    with the OpenCV model (principal point offset, x-left/y-up camera frame)."""
+    pinhole = _scene(**{"camera.skew": 0.0, "camera.dist": [0.0] * 5, "camera.fy": 4000.0})
+    assert render.is_pinhole(pinhole.camera)
+    d = render.scene_dict(pinhole, pinhole.poses[0], variant="scalar_rgb", spp=1, integrator=False)
+    assert d["sensor"]["type"] == "perspective"
+    mi_scene = mi.load_dict(d)
+    cam = pinhole.camera
+    pixels = np.random.default_rng(1).uniform([-0.5, -0.5], [cam.width - 0.5, cam.height - 0.5], (500, 2))
+    _, dirs, _ = _sensor_directions(mi_scene, pixels, None, cam.size)
+    expected, _ = cam.unproject(pixels)
+    assert _angle_px(dirs, expected, cam.K[0, 0]).max() < 2e-3
+
+
+# -------------------------------------------------------------------------- geometry
+
+
+def test_geometry_reflected_rays_pass_through_corners(variant, scene):
+    """Rays through corners_px, traced by Mitsuba: reflected at Mitsuba's mirror hit,
+    they pass within 1e-3 mm of the 3D corners and hit Mitsuba's board there."""
+    center = scene.mirror.center
+    worst_line, worst_board = 0.0, 0.0
+    for index, pose in enumerate(scene.poses):
+        vt = truth.view_truth(scene.rig, scene.board, pose, index)
+        assert vt.visible.all()
+        mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
+        d, valid = scene.camera.unproject(vt.corners_px)
+        assert valid.all()
+        n = len(d)
+        origin = np.broadcast_to(-center, (n, 3))
+        si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                                             mi.Vector3f(*d.T.astype(np.float32))))
+        assert np.all(np.array(si.is_valid()))
+        hit = np.array(si.p, dtype=np.float64).T
+        normal = np.array(si.n, dtype=np.float64).T
+        assert np.abs(np.linalg.norm(hit, axis=-1) - scene.mirror.radius).max() < 1e-4
+        reflected = d - 2.0 * np.sum(d * normal, axis=-1, keepdims=True) * normal
+        reflected /= np.linalg.norm(reflected, axis=-1, keepdims=True)
+        corner = vt.corners_cam - center
+        offset = corner - hit
+        line_dist = np.linalg.norm(offset - np.sum(offset * reflected, -1, keepdims=True) * reflected, axis=-1)
+        worst_line = max(worst_line, line_dist.max())
+        # on along the reflected line, from a point on that line: Mitsuba's board
+        start = hit + reflected * 1.0
+        si2 = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*start.T.astype(np.float32)),
+                                              mi.Vector3f(*reflected.T.astype(np.float32))))
+        assert np.all(np.array(si2.is_valid()))
+        on_board = np.array(si2.p, dtype=np.float64).T
+        worst_board = max(worst_board, np.linalg.norm(on_board - corner, axis=-1).max())
+    assert worst_line < 1e-3
+    assert worst_board < 1e-3
+
+
+# ------------------------------------------------------------------------ photometry
+
+
+def _edge_points(img, origin, rig, pose, board, k, axis, half=3):
+    """Sub-pixel points on the imaged board line through corner k along board ``axis``.
+
+    Scan lines (image columns for a line that runs more horizontally, rows otherwise)
+    cross the edge at board offsets of 0.12..0.75 square from the corner, either side;
+    the model only places them. Along a scan, with pixels as exact area averages of a
+    black/white step (an ideal emissive render), the sum of the white fractions is the
+    distance from the scan's end to the edge, averaged over the pixel strip: exact for
+    a straight edge, 1e-4 px for these curved ones. Scans whose ends are not pure black
+    and pure white (another edge nearby) are dropped.
+    """
+    e = np.zeros(3)
+    e[axis] = board.square
+    s = np.concatenate([-np.linspace(0.12, 0.75, 60), np.linspace(0.12, 0.75, 60)])
+    guide = rig.project(pose.transform(board.points[k] + s[:, None] * e)).pixels
+    tangent = guide[-1] - guide[0]
+    along_u = abs(tangent[0]) >= abs(tangent[1])
+    lo, hi = render.BLACK, render.WHITE
+    points = {}
+    for g in guide:
+        u, v = int(round(g[0])), int(round(g[1]))
+        if along_u:  # scan the column u around row v: edge row as a function of u
+            scan = img[v - half - origin[1]:v + half + 1 - origin[1], u - origin[0]]
+            key, first = u, v - half
+        else:
+            scan = img[v - origin[1], u - half - origin[0]:u + half + 1 - origin[0]]
+            key, first = v, u - half
+        white = (scan - lo) / (hi - lo)
+        ends_pure = all(min(abs(w), abs(1 - w)) < 1e-3 for w in (white[0], white[-1]))
+        if not ends_pure or abs(white[0] - white[-1]) < 0.5:
+            continue
+        edge = first - 0.5 + white.sum() if white[0] > 0.5 else first + scan.size - 0.5 - white.sum()
+        points[key] = edge
+    return along_u, np.array(sorted(points.items()))
+
+
+def _fit_corner(img, origin, rig, pose, board, k):
+    """Corner k as the crossing of quadratics fitted to its two edge lines, or None."""
+    curves = []
+    for axis in (0, 1):
+        along_u, pts = _edge_points(img, origin, rig, pose, board, k, axis)
+        if len(pts) < 6:
+            return None
+        centre = pts[:, 0].mean()
+        curves.append((along_u, centre, np.polyfit(pts[:, 0] - centre, pts[:, 1], 2)))
+
+    def residual(p):
+        return [(p[1] - np.polyval(c, p[0] - m)) if along_u else (p[0] - np.polyval(c, p[1] - m))
+                for along_u, m, c in curves]
+
+    start = rig.project(pose.transform(board.points[k])).pixels
+    return optimize.fsolve(residual, start, xtol=1e-12)
+
+
+def test_photometry_corners_match_truth(variant, scene):
+    """Ideal render (emissive board, ideal mirror): the corners found from the rendered
+    edges agree with corners_px to 0.01 px RMS; and the board's origin square is black."""
+    hq = dataclasses.replace(scene, render=dataclasses.replace(scene.render, spp=256, margin_px=3))
+    errors = []
+    for index in (0, 1):
+        pose = hq.poses[index]
+        assert not render.board_directly_visible(hq, pose)
+        black = np.zeros((hq.camera.height, hq.camera.width, 3), np.float32)
+        image, crop = render.render_view(hq, index, variant=variant, background=black)
+        grey = image[:, :, 1].astype(np.float64)
+        vt = truth.view_truth(hq.rig, hq.board, pose, index)
+        x0, y0, w, h = crop
+        img = grey[y0:y0 + h, x0:x0 + w]
+        found = 0
+        for k in range(hq.board.n):
+            p = _fit_corner(img, (x0, y0), hq.rig, pose, hq.board, k)
+            if p is not None:
+                errors.append(p - vt.corners_px[k])
+                found += 1
+        assert found >= hq.board.n // 2
+        # square (0, 0), at board (-s/2, -s/2), is black; its neighbour along x is white
+        s = hq.board.square
+        centres = hq.rig.project(pose.transform(np.array([[-s / 2, -s / 2, 0], [s / 2, -s / 2, 0]]))).pixels
+        values = [grey[int(round(c[1])), int(round(c[0]))] for c in centres]
+        assert values[0] == pytest.approx(render.BLACK, abs=1e-4)
+        assert values[1] == pytest.approx(render.WHITE, abs=1e-4)
+    errors = np.array(errors)
+    rms = np.sqrt(np.mean(np.sum(errors**2, axis=-1)))
+    assert rms < 0.01, f"corner RMS {rms:.4f} px over {len(errors)} corners"
+
+
+def test_footprint_holds_the_whole_board(variant, scene):
+    """A full-frame render of the emissive board in a black world is zero outside the
+    crop window that the forward projection predicts (margin 0)."""
+    small = dataclasses.replace(scene, render=dataclasses.replace(scene.render, margin_px=0))
+    pose = small.poses[2]
+    crop = render.board_footprint(small.rig, small.board, pose, 0)
+    full = mi.load_dict(render.scene_dict(small, pose, variant=variant, spp=4))
+    image = np.array(mi.render(full, spp=4, seed=3))[:, :, 1]
+    lit = np.argwhere(image > 0)
+    x0, y0, w, h = crop
+    assert lit.size
+    assert lit[:, 1].min() >= x0 and lit[:, 1].max() <= x0 + w - 1
+    assert lit[:, 0].min() >= y0 and lit[:, 0].max() <= y0 + h - 1
+    # and tight: the lit area reaches within 2 px of every side
+    assert lit[:, 1].min() - x0 <= 2 and x0 + w - 1 - lit[:, 1].max() <= 2
+    assert lit[:, 0].min() - y0 <= 2 and y0 + h - 1 - lit[:, 0].max() <= 2
+
+
+def test_background_is_each_view_outside_its_crop(variant):
+    """The board-free frame rendered once equals, outside each crop, a full render of
+    the view with its board and lamp (up to sampling noise)."""
+    scene = _tiny()
+    background = render.render_background(scene, variant=variant)
+    for pose in scene.poses:
+        assert not render.board_directly_visible(scene, pose)
+        full = np.array(mi.render(mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=16)),
+                                  spp=16, seed=9))
+        x, y, w, h = render.board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
+        outside = np.ones(full.shape[:2], bool)
+        outside[y:y + h, x:x + w] = False
+        diff = (full - background)[outside]
+        assert abs(diff.mean()) < 1e-4 and np.abs(diff).max() < 0.02
+
+
+def test_directly_visible_board_gets_its_own_context(variant):
+    """A board between the camera and the mirror, seen directly in the image corner:
+    detected, and rendered there instead of the background."""
+    scene = _tiny()
+    R = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # printed face to the mirror
+    pose_in_view = Pose.from_matrix(R, [-218.0, -49.0, 150.0])  # covers u < 80, v < 80
+    near = dataclasses.replace(scene, poses=(pose_in_view,))
+    assert render.board_directly_visible(near, pose_in_view)
+    background = render.render_background(near, variant=variant)
+    image, _ = render.render_view(near, 0, variant=variant, background=background)
+    corner = np.abs(image[2:50, 2:50] - background[2:50, 2:50])
+    assert corner.mean() > 0.1
+    assert np.abs(image[-40:, -40:] - background[-40:, -40:]).mean() < 0.01
+
+
+# -------------------------------------------------------------- outputs and resume
+
+
+def _tiny(**changes):
+    base = {"camera.width": 320, "camera.height": 240, "camera.fx": 650.0, "camera.fy": 655.0,
+            "camera.cx": 160.0, "camera.cy": 119.0, "mirror.center": [-1.9, -8.6, 284.3],
+            "mirror.radius": 50.0, "views.count": 2, "views.distance": [100.0, 200.0],
+            "board.square": 20.0, "board.cols": 9, "board.rows": 6, "render.spp": 4,
+            "render.board_emitter": False, "render.mirror": "aluminium",
+            "camera.sensor": {"model": "ccd", "bits": 8}}
+    base.update(changes)
+    return _scene(**base)
+
+
+def _files(folder):
+    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
+
+
+def test_render_scene_outputs_truth_and_resume(variant, tmp_path):
+    scene = _tiny()
+    out = tmp_path / "set"
+    result = render.render_scene(scene, out, progress=False)
+    assert result.variant == variant
+    names = set(_files(out))
+    for i in range(2):
+        assert {truth.image_name(i), truth.exr_name(i), truth.record_name(i)} <= names
+    assert {"truth.json", "contact_sheet.png"} <= names
+    assert not [n for n in names if n.endswith(".tmp")]
+
+    png = cv2.imread(str(out / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint8 and png.shape == (240, 320)
+    exr = atomic.read_exr(out / "view_000.exr")
+    assert exr.shape == (240, 320, 3) and exr.dtype == np.float32
+    assert 0.02 < exr.mean() < 1.0 and np.isfinite(exr).all()
+
+    data = json.loads((out / "truth.json").read_text())
+    assert data["scene"] == "test_render" and data["variant"] == variant
+    np.testing.assert_allclose(data["camera"]["K"], scene.camera.K)
+    assert [v["id"] for v in data["views"]] == ["view_000", "view_001"]
+    loaded = truth.load_truth(out)
+    for i, v in enumerate(loaded.views):
+        pose = scene.poses[i]
+        R = Rotation.from_rotvec(v.rvec).as_matrix()
+        np.testing.assert_allclose(v.corners_cam, scene.board.points @ R.T + v.tvec, atol=1e-9)
+        np.testing.assert_array_equal(v.rvec, pose.rvec)
+        assert v.visible.all()
+        assert v.render_time_s > 0
+
+    # a second run keeps every view and rewrites nothing but the sheet and truth.json
+    before = _files(out)
+    again = render.render_scene(scene, out, progress=False)
+    assert all(v.resumed for v in again.views)
+    assert again.background_time_s == 0.0  # nothing to render, no background either
+    after = _files(out)
+    for i in range(2):
+        for name in (truth.image_name(i), truth.exr_name(i), truth.record_name(i)):
+            assert after[name] == before[name]
+
+
+
+_KILLER = """
+import os, signal, sys
+from spherecat import render
+real_replace = os.replace
+def replace(src, dst):
+    if str(dst).endswith("view_001.png"):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real_replace(src, dst)
+os.replace = replace
+parser = __import__("argparse").ArgumentParser()
+render.add_arguments(parser)
+sys.exit(render.run(parser.parse_args(sys.argv[1:])))
+"""
+
+_TINY_TOML = """
+name = "tiny"
+seed = 4
+[camera]
+width = 320
+height = 240
+fx = 650.0
+fy = 655.0
+cx = 160.0
+cy = 119.0
+[mirror]
+center = [-1.9, -8.6, 284.3]
+radius = 50.0
+[board]
+cols = 9
+rows = 6
+square = 20.0
+[views]
+count = 3
+distance = [100.0, 200.0]
+[render]
+spp = 4
+"""
+
+
+def test_killed_run_resumes_without_partial_files(variant, tmp_path):
+    """SIGKILL while view 1's PNG is being put in place: view 0 is finished, view 1 has
+    no PNG and no record (its temporary file is all that is left), and a restart keeps
+    view 0, renders the rest and removes the temporary file."""
+    scene_file = tmp_path / "tiny.toml"
+    scene_file.write_text(_TINY_TOML)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-c", _KILLER, str(scene_file), "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr
+    names = set(_files(out))
+    assert {"view_000.png", "view_000.exr", "view_000.json"} <= names
+    assert "view_001.png" not in names and "view_001.json" not in names and "truth.json" not in names
+    assert [n for n in names if n.endswith(".tmp")] and all(n.startswith(".view_001.png.") for n in names
+                                                              if n.endswith(".tmp"))
+    kept = _files(out)["view_000.png"]
+    result = render.render_scene(load_scene(scene_file), out, progress=False)
+    assert [v.resumed for v in result.views] == [True, False, False]
+    after = _files(out)
+    assert after["view_000.png"] == kept
+    assert not [n for n in after if n.endswith(".tmp")]
+    assert {"view_001.png", "view_002.json", "truth.json", "contact_sheet.png"} <= set(after)
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    target = tmp_path / "a.json"
+    atomic.write_json(target, {"x": 1})
+    with pytest.raises(TypeError):
+        atomic.write_json(target, {"x": object()})
+    assert json.loads(target.read_text()) == {"x": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_cli_bad_scene_is_one_line_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nseed = 1\n[camera]\nwidth = 64\n')
+    out = tmp_path / "out"
+    parser = argparse.ArgumentParser()
+    render.add_arguments(parser)
+    code = render.run(parser.parse_args([str(bad), "--out", str(out)]))
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and str(bad) in err
+    assert not out.exists()
+
+
+# ------------------------------------------------------------------------------ LLVM
+
+
+def test_llvm_fallback_to_scalar_with_one_notice(monkeypatch, capsys):
+    monkeypatch.setattr(llvm, "find_libllvm", lambda: None)
+    assert llvm.choose_variant("auto") == "scalar_rgb"
+    assert llvm.choose_variant("llvm_ad_rgb") == "scalar_rgb"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("scalar_rgb" in line for line in err)
+    assert llvm.choose_variant("scalar_spectral") == "scalar_spectral"
+    assert capsys.readouterr().err == ""
+
+
+def test_old_or_unknown_llvm_is_never_chosen(tmp_path, monkeypatch):
+    old = tmp_path / "libLLVM-15.so.1"
+    old.write_bytes(b"\x7fELF not really")
+    monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(old))
+    assert llvm.find_libllvm() is None
+    unversioned = tmp_path / "libLLVM.so"
+    unversioned.write_bytes(b"junk")
+    monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(unversioned))
+    assert llvm.find_libllvm() is None
+    assert llvm.library_version("/x/libLLVM.so.19.1") == 19
+    assert llvm.library_version("/x/libLLVM-14.0.6.so.1") == 14
+    assert llvm.library_version("/x/libLLVM-16.dylib") == 16
+
+
+def test_scalar_fallback_renders(monkeypatch, tmp_path):
+    """With no usable LLVM, a render still works (scalar_rgb, built-in perspective
+    sensor and path integrator) and the board shows where the model puts it."""
+    monkeypatch.setattr(llvm, "find_libllvm", lambda: None)
+    scene = _tiny(**{"camera.skew": 0.0, "camera.dist": [0.0] * 5,
+                     "camera.fy": 650.0, "camera.cx": 159.5, "camera.cy": 119.5, "views.count": 1, "render.spp": 2,
+                     "render.board_emitter": True, "render.mirror": "ideal"})
+    try:
+        result = render.render_scene(scene, tmp_path, progress=False)
+        assert result.variant == "scalar_rgb"
+        exr = atomic.read_exr(tmp_path / "view_000.exr")[:, :, 1]
+        x0, y0, w, h = render.board_footprint(scene.rig, scene.board, scene.poses[0], 0)
+        inside = np.zeros(exr.shape, bool)
+        inside[y0:y0 + h, x0:x0 + w] = True
+        assert exr[inside].max() > 0.5 and exr[~inside].max() == 0.0
+    finally:
+        render.use_variant("auto")
