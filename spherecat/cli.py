@@ -14,6 +14,7 @@ import sys
 # command -> (module, one-line help), in the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("spherecat.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
+    "calibrate": ("spherecat.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
 }
 
 

@@ -1,0 +1,221 @@
+"""Board pose from detected corners, through the non-central mirror camera (resection).
+
+``estimate_pose(rig, board, pixels)`` finds the board -> camera pose (Rodrigues rvec,
+tvec in mm, ``X_cam = R @ P_board + t``) that best explains the detected corners of one
+view, with the rig (camera and mirror) held fixed.
+
+Method, in three stages:
+
+1. *Linear, central approximation.* Each usable corner is back-projected (``rig.
+   backproject``) to a ray with origin ``o_k`` on the mirror and unit direction ``d_k``.
+   A board corner ``P_k = (X_k, Y_k, 0)`` lies on its ray when
+   ``(I - d_k d_k^T) (r1 X_k + r2 Y_k + t - o_k) = 0``: linear in the 9 unknowns
+   ``(r1, r2, t)``. The rays of one view all leave a small patch of the mirror, so they
+   nearly meet in a point and the inhomogeneous part of that system is weak. We move
+   the origin to the point ``v`` closest to all rays, drop the (small) remaining
+   offsets ``o_k - v``, solve the homogeneous system by SVD, fix its scale and sign from
+   ``|r1| = |r2| = 1`` and "the board lies in front along the rays", and take the
+   nearest rotation. The translation is then re-solved with the full non-central
+   equation, which is linear and well conditioned in ``t`` alone.
+2. *Object space.* Least squares on the angle-weighted distance of each corner from
+   its ray: smooth and defined for every pose, so it cannot get stuck on corners that
+   the forward projection cannot see.
+3. *Image space.* Least squares on the forward-projection (FP) reprojection error in
+   pixels, with the analytic Jacobian ``d_pixels/d_points @ d_points/d_pose``.
+
+Failures are a result, never an exception: fewer than 4 usable corners (masked,
+non-finite, or off the mirror when back-projected), or corners that the fitted pose
+cannot see, give ``ok=False`` and a message. A wrong array shape is a ``ValueError``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+import spherecat as sc
+from spherecat.view import Pose
+
+#: Residual (px, per coordinate) given to the least-squares solvers for a corner whose
+#: forward projection does not exist at the trial parameters (hidden, inside the
+#: mirror, ...). Its Jacobian is zero. A step that loses a corner therefore raises the
+#: cost far above any real reprojection error and the trust-region solver rejects it.
+INVALID_RESIDUAL_PX = 1.0e3
+
+#: Fewest usable corners for a pose (6 unknowns, 2 equations per corner, planar board).
+MIN_CORNERS = 4
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Result of :func:`estimate_pose`.
+
+    pose: the fitted board -> camera pose, or None when none could be fitted.
+    rms_px, max_px: RMS and largest reprojection distance (px) over the corners used.
+    residuals_px: (N,) reprojection distance of every board corner at ``pose``; NaN
+        for corners not used (masked, non-finite pixels, rays missing the mirror) and
+        for corners the pose cannot see.
+    ok: True when a pose was fitted and every corner used is visible at it.
+    message: what happened, in words.
+    n_used: number of corners used in the fit.
+    """
+
+    pose: Pose | None
+    rms_px: float
+    max_px: float
+    residuals_px: np.ndarray
+    ok: bool
+    message: str
+    n_used: int = 0
+
+
+def pose_points_jacobian(rvec, tvec, points_board):
+    """Board points in the camera frame and their Jacobian w.r.t. the pose.
+
+    rvec, tvec: (3,) Rodrigues vector (rad) and translation (mm), board -> camera.
+    points_board: (N, 3) mm.
+    Returns points_cam (N, 3) and d_points_cam / d(rvec, tvec) as (N, 3, 6).
+    d(R P)/d rvec comes from OpenCV's Rodrigues Jacobian.
+    """
+    R, dR = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    # cv2 returns dR as (3, 9): row i is d vec(R) / d rvec_i, vec() row-major.
+    dR = dR.reshape(3, 3, 3)
+    P = np.asarray(points_board, dtype=np.float64)
+    points = P @ R.T + np.asarray(tvec, dtype=np.float64)
+    jac = np.empty(P.shape[:-1] + (3, 6))
+    jac[..., :3] = np.einsum("iab,nb->nai", dR, P)
+    jac[..., 3:] = np.eye(3)
+    return points, jac
+
+
+def project_residuals(rig, points_cam, pixels, jacobian=False):
+    """FP reprojection residuals ``project(points) - pixels`` with the invalid fallback.
+
+    points_cam (N, 3) mm, pixels (N, 2). Returns residuals (N, 2), visible (N,) bool and,
+    with ``jacobian=True``, d_residuals / d_points (N, 2, 3) (else None). Corners not
+    visible get :data:`INVALID_RESIDUAL_PX` in both coordinates and a zero Jacobian.
+    """
+    proj = rig.project(points_cam, jacobian=jacobian)
+    visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.isfinite(proj.pixels).all(axis=-1)
+    res = np.where(visible[:, None], proj.pixels - pixels, INVALID_RESIDUAL_PX)
+    d_points = np.where(visible[:, None, None], proj.d_points, 0.0) if jacobian else None
+    return res, visible, d_points
+
+
+def _validate(board, pixels, mask):
+    pixels = np.asarray(pixels, dtype=np.float64)
+    if pixels.shape != (board.n, 2):
+        raise ValueError(f"pixels: expected shape ({board.n}, 2) for the {board.cols}x{board.rows} board, "
+                         f"got {pixels.shape}")
+    use = np.isfinite(pixels).all(axis=-1)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != (board.n,):
+            raise ValueError(f"mask: expected shape ({board.n},), got {mask.shape}")
+        use &= mask.astype(bool)
+    return pixels, use
+
+
+def _linear_pose(P, origins, directions):
+    """Stage 1: central-approximation homogeneous solve, then the non-central t."""
+    proj = np.eye(3) - directions[:, :, None] * directions[:, None, :]  # (n, 3, 3)
+    # Point closest to all rays: sum_k A_k v = sum_k A_k o_k.
+    v = np.linalg.lstsq(proj.sum(axis=0), np.einsum("nab,nb->a", proj, origins), rcond=None)[0]
+    blocks = np.concatenate([proj * P[:, 0, None, None], proj * P[:, 1, None, None], proj], axis=2)
+    h = np.linalg.svd(blocks.reshape(-1, 9), full_matrices=False)[2][-1]
+    h *= 2.0 / (np.linalg.norm(h[:3]) + np.linalg.norm(h[3:6]))
+    X = np.outer(P[:, 0], h[:3]) + np.outer(P[:, 1], h[3:6]) + h[6:]
+    if np.einsum("na,na->", directions, X - (origins - v)) < 0:
+        h = -h
+    r1, r2 = h[:3], h[3:6]
+    rot = Rotation.from_matrix(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    R = rot.as_matrix()
+    rhs = np.einsum("nab,nb->a", proj, origins - P @ R.T)
+    t = np.linalg.lstsq(proj.sum(axis=0), rhs, rcond=None)[0]
+    return rot.as_rotvec(), t
+
+
+def _refine_object_space(x0, P, origins, directions):
+    """Stage 2: angle-weighted point-to-ray distances, 3 residuals per corner."""
+    proj = np.eye(3) - directions[:, :, None] * directions[:, None, :]
+    points0, _ = pose_points_jacobian(x0[:3], x0[3:], P)
+    depth = np.einsum("na,na->n", directions, points0 - origins)
+    weight = 1.0 / np.maximum(depth, 1e-3 * np.abs(depth).max() + 1e-9)
+
+    def fun(x):
+        pts, _ = pose_points_jacobian(x[:3], x[3:], P)
+        return (weight[:, None] * np.einsum("nab,nb->na", proj, pts - origins)).ravel()
+
+    def jac(x):
+        _, d = pose_points_jacobian(x[:3], x[3:], P)
+        return (weight[:, None, None] * np.einsum("nab,nbk->nak", proj, d)).reshape(-1, 6)
+
+    return least_squares(fun, x0, jac=jac, method="lm").x
+
+
+def _refine_image_space(rig, x0, P, pixels):
+    """Stage 3: FP reprojection error (px), analytic Jacobian."""
+
+    def fun(x):
+        pts, _ = pose_points_jacobian(x[:3], x[3:], P)
+        return project_residuals(rig, pts, pixels)[0].ravel()
+
+    def jac(x):
+        pts, d = pose_points_jacobian(x[:3], x[3:], P)
+        d_points = project_residuals(rig, pts, pixels, jacobian=True)[2]
+        return np.einsum("nab,nbk->nak", d_points, d).reshape(-1, 6)
+
+    return least_squares(fun, x0, jac=jac, method="trf", x_scale="jac")
+
+
+def _failure(board, message, n_used=0):
+    return PoseEstimate(None, np.nan, np.nan, np.full(board.n, np.nan), False, message, n_used)
+
+
+def estimate_pose(rig, board, pixels, mask=None) -> PoseEstimate:
+    """Fit the pose of ``board`` to its detected corners seen through ``rig``.
+
+    rig: sc.Rig (camera and mirror, held fixed). board: spherecat.board.Board.
+    pixels: (board.n, 2) detected corners in board order (OpenCV pixels); NaN rows are
+        ignored. mask: optional (board.n,) bool, True for corners to use.
+    Returns a :class:`PoseEstimate`; never raises for geometry (too few corners, rays
+    missing the mirror, an unfittable ordering), only for wrong shapes (ValueError).
+    A wrong corner ordering (e.g. a handedness flip) still yields a pose, with a large
+    ``rms_px``: comparing ``rms_px`` across orderings is up to the caller.
+    """
+    pixels, use = _validate(board, pixels, mask)
+    if use.sum() < MIN_CORNERS:
+        return _failure(board, f"only {int(use.sum())} usable corners (need >= {MIN_CORNERS})", int(use.sum()))
+    rays = rig.backproject(pixels[use])
+    hit = np.asarray(rays.valid, dtype=bool) & np.isfinite(rays.origin).all(-1) & np.isfinite(rays.direction).all(-1)
+    idx = np.flatnonzero(use)[hit]
+    if idx.size < MIN_CORNERS:
+        return _failure(board, f"only {idx.size} corners back-project onto the mirror (need >= {MIN_CORNERS})",
+                        idx.size)
+    P = board.points[idx]
+    origins, directions = rays.origin[hit], rays.direction[hit]
+
+    rvec, tvec = _linear_pose(P, origins, directions)
+    x = _refine_object_space(np.r_[rvec, tvec], P, origins, directions)
+    sol = _refine_image_space(rig, x, P, pixels[idx])
+    pose = Pose(sol.x[:3], sol.x[3:])
+
+    residuals = np.full(board.n, np.nan)
+    res, visible, _ = project_residuals(rig, pose.transform(P), pixels[idx])
+    residuals[idx[visible]] = np.linalg.norm(res[visible], axis=-1)
+    if not visible.any():
+        return PoseEstimate(pose, np.nan, np.nan, residuals, False,
+                            f"none of the {idx.size} corners is visible at the fitted pose", idx.size)
+    used = residuals[idx[visible]]
+    rms, worst = float(np.sqrt(np.mean(used**2))), float(used.max())
+    if not visible.all():
+        return PoseEstimate(pose, rms, worst, residuals, False,
+                            f"{int((~visible).sum())} of {idx.size} corners are not visible at the fitted pose",
+                            idx.size)
+    if not np.isfinite(sol.x).all() or sol.status <= 0:
+        return PoseEstimate(pose, rms, worst, residuals, False, f"refinement failed: {sol.message}", idx.size)
+    return PoseEstimate(pose, rms, worst, residuals, True, f"fitted to {idx.size} corners", idx.size)

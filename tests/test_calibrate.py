@@ -1,0 +1,283 @@
+"""Mirror calibration on synthetic detections: the true corners (the model's FP of the
+scenes' posed boards) plus Gaussian noise of known sigma, against the ground truth."""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import spherecat as sc
+from spherecat import calibrate as cal
+from spherecat.detect import FORMAT as DETECTIONS_FORMAT
+from spherecat.scene import load_scene
+from spherecat.truth import view_truth, write_truth
+
+SCENES_DIR = Path(__file__).resolve().parents[1] / "scenes"
+SCENES = sorted(SCENES_DIR.glob("*.toml"))
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_scene(SCENES_DIR / "paper.toml")
+
+
+@pytest.fixture(scope="module")
+def quick():
+    return load_scene(SCENES_DIR / "quick.toml")
+
+
+def start_rig(scene, seed):
+    return scene.rig.with_mirror(cal.perturbed_mirror(scene.mirror, seed))
+
+
+def test_perturbed_start_stays_in_its_box(paper):
+    for seed in range(20):
+        m = cal.perturbed_mirror(paper.mirror, seed)
+        assert np.all(np.abs(m.center - paper.mirror.center) <= 10.0)
+        assert abs(m.radius / paper.mirror.radius - 1) <= 0.01
+    assert not np.allclose(cal.perturbed_mirror(paper.mirror, 1).center, cal.perturbed_mirror(paper.mirror, 2).center)
+
+
+def test_noise_free_detections_recover_the_truth(paper):
+    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses)
+    res = cal.calibrate(start_rig(paper, 3), paper.board, obs)
+    assert res.status == "converged" and res.success, res.message
+    assert abs(res.mirror.radius - paper.mirror.radius) < 1e-6
+    np.testing.assert_allclose(res.mirror.center, paper.mirror.center, atol=1e-5)
+    for (view_id, pose), true in zip(res.poses, paper.poses):
+        np.testing.assert_allclose(pose.R, true.R, atol=1e-9)
+        np.testing.assert_allclose(pose.tvec, true.tvec, atol=1e-5)
+    assert res.max_px < 1e-6
+    assert res.n_views == 15 and res.n_points == 15 * 48 and res.n_params == 94
+    assert res.n_invalid == 0 and not res.skipped
+
+
+def test_intrinsics_refinement_recovers_perturbed_intrinsics():
+    scene = load_scene(SCENES_DIR / "offaxis.toml")  # distorted, off-axis mirror
+    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses)
+    vec = scene.camera.intrinsics.copy()
+    vec[:4] += [2.0, -1.5, 1.0, -0.5]
+    rig0 = sc.Rig(sc.Camera.from_intrinsics(vec, scene.camera.size), cal.perturbed_mirror(scene.mirror, 1))
+    res = cal.calibrate(rig0, scene.board, obs, refine_intrinsics=("fx", "fy", "cx", "cy"))
+    assert res.success, res.message
+    np.testing.assert_allclose(res.intrinsics, scene.camera.intrinsics, atol=1e-6)
+    assert abs(res.mirror.radius - scene.mirror.radius) < 1e-6
+    assert res.refined_intrinsics == ("fx", "fy", "cx", "cy")
+    assert res.names[-4:] == ["fx", "fy", "cx", "cy"]
+    assert np.isnan(res.intrinsics_std[4:]).all()
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_converges_from_perturbed_starts_on_every_scene(path):
+    scene = load_scene(path)
+    sigma = 0.05
+    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=11)
+    optima = []
+    for seed in (0, 1):
+        res = cal.calibrate(start_rig(scene, seed), scene.board, obs)
+        assert res.status == "converged", res.message
+        err = np.r_[res.mirror.center - scene.mirror.center, res.mirror.radius - scene.mirror.radius]
+        assert np.all(np.abs(err) < 4 * np.r_[res.std.center, res.std.radius])
+        assert res.sigma_px == pytest.approx(sigma, rel=0.15)
+        optima.append(res.mirror.params)
+    # The same data from two starts: one optimum, far inside its uncertainty.
+    np.testing.assert_allclose(optima[0], optima[1], atol=1e-3 * res.std.radius + 1e-6)
+
+
+def test_reported_sigma_is_consistent_with_the_errors(quick):
+    """Over 30 noise seeds the mirror errors follow the reported covariance, and the
+    delta-method corr(r, |c|) and std(|c|) match their sample values."""
+    sigma, seeds = 0.05, range(30)
+    d2, z, radius, distance, corr, std_distance = [], [], [], [], [], []
+    for seed in seeds:
+        obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=sigma, seed=1000 + seed)
+        res = cal.calibrate(start_rig(quick, seed), quick.board, obs)
+        assert res.success, res.message
+        err = res.mirror.params - quick.mirror.params
+        cov = res.covariance[:4, :4]
+        d2.append(err @ np.linalg.solve(cov, err))
+        z.append(err / np.sqrt(np.diag(cov)))
+        radius.append(res.mirror.radius)
+        distance.append(np.linalg.norm(res.mirror.center))
+        corr.append(res.correlation_radius_center_distance)
+        std_distance.append(res.derived["center_distance"][1])
+    z = np.asarray(z)
+    assert np.all(np.abs(z) < 3.5)
+    assert np.mean(np.abs(z) < 3) >= 0.97
+    # Mahalanobis distances of the 4 mirror errors ~ chi2(4); normalised errors ~ N(0, 1).
+    assert stats.kstest(d2, "chi2", args=(4,)).pvalue > 0.01
+    assert stats.kstest(z.ravel(), "norm").pvalue > 0.01
+    assert 0.7 < np.sqrt(np.mean(z**2)) < 1.3
+    # corr(r, |c|) is close to 1 (the scale of the rig is weakly observed): compare the
+    # residual 1 - corr, and the spread of |c| against its reported std.
+    sample = np.corrcoef(radius, distance)[0, 1]
+    assert 0.3 < (1 - sample) / (1 - np.mean(corr)) < 3.0
+    spread = np.std(distance, ddof=1) / np.mean(std_distance)
+    assert stats.chi2(len(seeds) - 1).ppf(0.001) < spread**2 * (len(seeds) - 1) < stats.chi2(len(seeds) - 1).ppf(0.999)
+
+
+def test_sparse_jacobian_matches_finite_differences(paper):
+    board = paper.board
+    obs = cal.synthetic_observations(paper.rig, board, paper.poses[:3], sigma_px=0.2, seed=1)
+    views = cal.check_observations(board, obs)
+    problem = cal.CalibrationProblem(paper.rig, board, views, intrinsics=(0, 1, 2, 3, 4, 5, 6, 7, 8, 9))
+    rng = np.random.default_rng(2)
+    poses = [(p.rvec + rng.normal(0, 0.01, 3), p.tvec + rng.normal(0, 1.0, 3)) for p in paper.poses[:3]]
+    vec = paper.camera.intrinsics + np.r_[5.0, -3.0, 1.0, 2.0, 0.5, 0.01, -0.02, 1e-4, -2e-4, 0.01]
+    x = problem.pack(paper.mirror.params + [1.0, -0.5, 2.0, 0.3], poses, vec)
+    res, visible, jac = problem.evaluate(x, jacobian=True)
+    assert visible.all()
+    assert jac.format == "csr" and jac.shape == (2 * board.n * 3, 4 + 18 + 10)
+    assert jac.nnz == 2 * board.n * 3 * (10 + 10)
+    fd = np.empty(jac.shape)
+    for j in range(x.size):
+        # The pixels are linear in each intrinsic, so a large step there has no
+        # truncation error and keeps round-off small for the tiny k2, k3 columns.
+        h = 1e-6 * max(1.0, abs(x[j])) if j < 22 else 1e-2
+        step = np.zeros_like(x)
+        step[j] = h
+        fd[:, j] = (problem.fun(x + step) - problem.fun(x - step)) / (2 * h)
+    dense = jac.toarray()
+    scale = np.abs(fd).max(axis=0) + 1e-12
+    assert np.max(np.abs(dense - fd) / scale) < 1e-6
+    assert np.all(dense[:, 4:22][fd[:, 4:22] == 0] == 0)  # a view's rows ignore the other poses
+
+
+def test_table1_rows_reach_the_same_optimum(quick):
+    obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
+    methods = cal.TABLE1_METHODS[:2]
+    rows = cal.table1(start_rig(quick, 0), quick.board, obs, methods=methods, truth=quick.mirror)
+    assert [r["method"] for r in rows] == [m[0] for m in methods]
+    analytic, fd = rows
+    assert analytic["status"] == fd["status"] == "converged"
+    assert abs(fd["d_cost_rel"]) < 1e-8
+    assert abs(fd["d_radius"]) < 1e-3 * analytic["std_radius"]
+    # Finite differences need a residual evaluation per unknown for each Jacobian.
+    assert fd["n_residual_calls"] >= fd["njev"] * (4 + 6 * 4)
+    assert analytic["n_residual_calls"] == analytic["nfev"]
+    assert analytic["speedup"] == 1.0
+
+
+# ------------------------------------------------------------------------- failures
+
+
+def test_no_detections(paper):
+    nan = np.full((paper.board.n, 2), np.nan)
+    res = cal.calibrate(start_rig(paper, 0), paper.board, [("view_000", nan, None), ("view_001", nan, None)])
+    assert res.status == "no_detections" and not res.success and res.mirror is None
+    assert [i for i, _ in res.skipped] == ["view_000", "view_001"]
+    res = cal.calibrate(start_rig(paper, 0), paper.board, [])
+    assert res.status == "no_detections"
+
+
+def test_too_few_views(paper):
+    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:1], sigma_px=0.1)
+    res = cal.calibrate(start_rig(paper, 0), paper.board, obs)
+    assert res.status == "too_few_views" and not res.success
+    assert "need >= 2" in res.message
+
+
+def test_diverging_start_reports_the_bound(paper):
+    # 60 mm off in depth, outside the default +-25 mm centre box around the start:
+    # the optimum cannot be reached.
+    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses, sigma_px=0.05, seed=2)
+    far = sc.SphericalMirror(paper.mirror.center + [0.0, 0.0, 60.0], paper.mirror.radius)
+    res = cal.calibrate(paper.rig.with_mirror(far), paper.board, obs)
+    assert res.status == "at_bound" and not res.success
+    assert "cz" in res.message
+
+
+def test_a_start_that_misses_the_corners_fails_initialisation(paper):
+    # A 10 mm sphere images as a small disc: the corners' rays miss it.
+    small = sc.SphericalMirror(paper.mirror.center, 10.0)
+    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:4], sigma_px=0.05)
+    res = cal.calibrate(paper.rig.with_mirror(small), paper.board, obs)
+    assert res.status == "init_failed" and not res.success
+    assert len(res.skipped) >= 3 and all("initial pose failed" in r for _, r in res.skipped)
+
+
+def test_bad_input_raises_value_error_naming_it(paper):
+    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:2])
+    with pytest.raises(ValueError, match=r"observations\[0\].*pixels"):
+        cal.calibrate(start_rig(paper, 0), paper.board, [("v", np.zeros((3, 2)), None)])
+    with pytest.raises(ValueError, match="jacobian"):
+        cal.calibrate(start_rig(paper, 0), paper.board, obs, jacobian="complex-step")
+    with pytest.raises(ValueError, match="bounds"):
+        cal.calibrate(start_rig(paper, 0), paper.board, obs, bounds=([0, 0, 0, 1], [1, 1, 1, 2]))
+    with pytest.raises(ValueError, match="refine_intrinsics"):
+        cal.calibrate(start_rig(paper, 0), paper.board, obs, refine_intrinsics=("focal",))
+
+
+def test_default_bounds_keep_the_camera_outside_the_mirror(paper):
+    lo, hi = cal.mirror_bounds(sc.SphericalMirror([0.0, 0.0, 120.0], 50.0))
+    assert hi[3] < lo[2]  # the nearest centre of the box is lo[2] from the camera
+    assert lo[3] == 25.0
+
+
+# ---------------------------------------------------------------------- data set, CLI
+
+
+def write_dataset(directory, scene, sigma, found, seed=0):
+    views = [view_truth(scene.rig, scene.board, pose, i) for i, pose in enumerate(scene.poses)]
+    write_truth(directory, scene, views, variant="scalar_rgb")
+    rng = np.random.default_rng(seed)
+    entries = []
+    for view, ok in zip(views, found):
+        px = view.corners_px + rng.normal(0, sigma, view.corners_px.shape)
+        px[~view.visible] = np.nan
+        entries.append({
+            "id": view.id, "image": view.image, "found": ok, "reason": "" if ok else "no chessboard found",
+            "ordering": "identity", "n_found": int(view.visible.sum()) if ok else 0,
+            "corners_px": [None if not (ok and np.isfinite(p).all()) else p.tolist() for p in px],
+            "flags": [3] * scene.board.n, "initial_px": [None] * scene.board.n, "pose": None,
+            "fit_rms_px": None, "time_s": 0.1,
+        })
+    doc = {"format": DETECTIONS_FORMAT, "source": str(directory / "truth.json"),
+           "board": {"cols": scene.board.cols, "rows": scene.board.rows, "square": scene.board.square,
+                     "border": scene.board.border}, "views": entries}
+    (directory / "detections.json").write_text(json.dumps(doc))
+
+
+def test_command_line_writes_calib_json(paper, tmp_path):
+    found = [True] * len(paper.poses)
+    found[3] = False
+    write_dataset(tmp_path, paper, 0.05, found)
+    parser = argparse.ArgumentParser()
+    cal.add_arguments(parser)
+    out = tmp_path / "out" / "calib.json"
+    out.parent.mkdir()
+    args = parser.parse_args([str(tmp_path), "--seed", "4", "--out", str(out)])
+    assert cal.run(args) == 0
+    doc = json.loads(out.read_text())
+    assert sorted(p.name for p in out.parent.iterdir()) == ["calib.json"]  # nothing half-written left
+    for key in ("mirror", "std", "views", "rms_px", "mean_px", "max_px", "n_points", "nfev", "time_s", "status"):
+        assert key in doc
+    assert doc["status"] == "converged"
+    assert abs(doc["mirror"]["radius"] - paper.mirror.radius) < 4 * doc["std"]["radius"]
+    assert [v["id"] for v in doc["views"]] == [f"view_{i:03d}" for i in range(15) if i != 3]
+    assert doc["skipped"] == [{"id": "view_003", "reason": "board not found: no chessboard found"}]
+    assert doc["n_points"] == 14 * 48
+    start = cal.perturbed_mirror(paper.mirror, 4)
+    np.testing.assert_allclose(doc["initial_mirror"]["center"], start.center)
+
+
+def test_command_line_init_flags_and_failed_detection(paper, tmp_path):
+    write_dataset(tmp_path, paper, 0.05, [False] * len(paper.poses))
+    parser = argparse.ArgumentParser()
+    cal.add_arguments(parser)
+    args = parser.parse_args([str(tmp_path), "--init-center", "-2", "-8", "280", "--init-radius", "51"])
+    assert cal.run(args) == 1
+    doc = json.loads((tmp_path / "calib.json").read_text())
+    assert doc["status"] == "no_detections" and doc["mirror"] is None
+    assert doc["initial_mirror"] == {"center": [-2.0, -8.0, 280.0], "radius": 51.0}
+    assert len(doc["skipped"]) == 15
+
+
+def test_unreadable_dataset_exits_2(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    cal.add_arguments(parser)
+    assert cal.run(parser.parse_args([str(tmp_path)])) == 2
+    assert "truth.json" in capsys.readouterr().err
