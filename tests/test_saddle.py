@@ -1,0 +1,149 @@
+"""Saddle-point corner refinement against analytically known X-junctions.
+
+The reference images are made here, independently of the refinement: each pixel is the
+area average of an exact pattern (two straight edges through a known centre, or a
+checkerboard mapped by a known homography), estimated with 16 x 16 samples per pixel,
+which places the pattern's corners to about 3e-3 px.
+"""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from spherecat.saddle import SaddleStatus, refine_saddle
+
+SUB = 16
+
+
+def _pixel_samples(shape):
+    h, w = shape
+    axis = (np.arange(SUB) + 0.5) / SUB - 0.5
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    return u[..., None, None] + axis[None, None, None, :], v[..., None, None] + axis[None, None, :, None]
+
+
+def x_junction(shape, centre, angle1, angle2, dark=0.1, light=0.9):
+    """Area-averaged image of two straight edges at angles angle1, angle2 through centre."""
+    u, v = _pixel_samples(shape)
+    x, y = u - centre[0], v - centre[1]
+    s1 = np.cos(angle1) * y - np.sin(angle1) * x
+    s2 = np.cos(angle2) * y - np.sin(angle2) * x
+    return np.where(s1 * s2 > 0, light, dark).mean(axis=(-1, -2))
+
+
+def homography_board(shape, H, dark=0.1, light=0.9):
+    """Area-averaged image of the unit checkerboard (squares of side 1) mapped by H."""
+    u, v = _pixel_samples(shape)
+    Hinv = np.linalg.inv(H)
+    w = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+    x = (Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]) / w
+    y = (Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]) / w
+    return np.where((np.floor(x) + np.floor(y)) % 2 == 0, dark, light).mean(axis=(-1, -2))
+
+
+def _junctions(rng, count, size=56):
+    for _ in range(count):
+        centre = np.full(2, size / 2) + rng.uniform(-0.5, 0.5, 2)
+        a1 = rng.uniform(0, np.pi)
+        a2 = a1 + rng.uniform(0.3, 0.7) * np.pi  # 54-126 degrees: sheared junctions
+        dark, light = (0.1, 0.9) if rng.random() < 0.5 else (0.9, 0.1)
+        yield centre, x_junction((size, size), centre, a1, a2, dark, light)
+
+
+@pytest.mark.parametrize("half_window, blur, tol_mean, tol_max", [
+    (3.0, 0.0, 0.015, 0.03),
+    (5.0, 0.0, 0.01, 0.02),
+    (5.0, 1.0, 0.01, 0.02),
+    (8.0, 1.5, 0.01, 0.02),
+])
+def test_straight_junctions(rng, half_window, blur, tol_mean, tol_max):
+    errors = []
+    for centre, image in _junctions(rng, 12):
+        if blur:
+            image = ndimage.gaussian_filter(image, blur)
+        start = centre + rng.uniform(-1.0, 1.0, 2)
+        fit = refine_saddle(image, start[None], half_window, gradient=np.zeros((1, 2)))
+        assert fit.status[0] == SaddleStatus.OK
+        errors.append(np.hypot(*(fit.points[0] - centre)))
+    errors = np.array(errors)
+    assert errors.mean() < tol_mean and errors.max() < tol_max, errors
+
+
+def test_perspective_board_corners(rng):
+    # A checkerboard under a strong homography: sheared, foreshortened squares of about
+    # 7.5-10 px high, their neighbouring edges inside the window as on a real board.
+    H = np.array([[12.0, 4.0, 14.0], [-2.5, 10.0, 22.0], [0.012, 0.02, 1.0]])
+    image = homography_board((80, 80), H)
+    grid = np.stack(np.meshgrid(np.arange(8), np.arange(8)), axis=-1).reshape(-1, 2).astype(float)
+    hom = np.c_[grid, np.ones(len(grid))] @ H.T
+    truth = hom[:, :2] / hom[:, 2:]
+    truth = truth[((truth > 18) & (truth < 62)).all(axis=1)]
+    assert len(truth) >= 9
+    start = truth + rng.uniform(-1.0, 1.0, truth.shape)
+    fit = refine_saddle(image, start, 3.5, gradient=np.zeros_like(start))
+    assert fit.ok.all()
+    err = np.hypot(*(fit.points - truth).T)
+    assert err.mean() < 0.015 and err.max() < 0.025, err
+
+
+def test_illumination_gradient(rng):
+    # A lamp's gradient across the window, 0.4 % per px as on the paper scene's renders:
+    # held at its known value it does not move the centre; fitted per corner it costs
+    # some precision, and its average over many corners (what the detector fits over a
+    # board) recovers it.
+    gamma = np.array([0.004, -0.003])
+    fitted = []
+    for centre, image in _junctions(rng, 8):
+        v, u = np.mgrid[0 : image.shape[0], 0 : image.shape[1]]
+        lit = image * (1.0 + gamma[0] * (u - centre[0]) + gamma[1] * (v - centre[1]))
+        start = (centre + rng.uniform(-0.5, 0.5, 2))[None]
+        known = refine_saddle(lit, start, 5.0, gradient=gamma[None])
+        assert known.ok[0] and np.hypot(*(known.points[0] - centre)) < 0.02
+        free = refine_saddle(lit, start, 5.0)
+        assert free.ok[0] and np.hypot(*(free.points[0] - centre)) < 0.05
+        fitted.append(free.gradient[0])
+    np.testing.assert_allclose(np.mean(fitted, axis=0), gamma, atol=0.0015)
+
+
+def test_noise_keeps_the_centre(rng):
+    centre, image = next(_junctions(rng, 1))
+    noisy = image + rng.normal(0.0, 0.02, image.shape)
+    fit = refine_saddle(noisy, centre[None] + 0.5, 5.0, gradient=np.zeros((1, 2)))
+    assert fit.ok[0] and np.hypot(*(fit.points[0] - centre)) < 0.05
+
+
+def test_monotone_tone_curve_keeps_the_centre(rng):
+    # Point symmetry survives any monotone tone curve applied pixel by pixel.
+    centre, image = next(_junctions(rng, 1))
+    fit = refine_saddle(image ** 2.2, centre[None] - 0.7, 5.0, gradient=np.zeros((1, 2)))
+    assert fit.ok[0] and np.hypot(*(fit.points[0] - centre)) < 0.02
+
+
+def test_not_a_corner():
+    size = 40
+    v, u = np.mgrid[0:size, 0:size].astype(float)
+    flat = np.full((size, size), 0.5)
+    edge = np.where(u + 0.3 * v > 25.2, 0.9, 0.1)
+    blob = np.exp(-((u - 20.3) ** 2 + (v - 19.6) ** 2) / 18.0)
+    for image in (flat, edge, blob):
+        fit = refine_saddle(image, np.array([[20.2, 19.7]]), 5.0)
+        assert fit.status[0] != SaddleStatus.OK
+        assert np.isnan(fit.points[0]).all()
+
+
+def test_statuses_and_shapes(rng):
+    centre, image = next(_junctions(rng, 1))
+    fit = refine_saddle(image, np.array([[2.0, 2.0], [np.nan, 5.0], centre]), 5.0)
+    assert fit.status.tolist() == [SaddleStatus.OUTSIDE_IMAGE, SaddleStatus.INVALID_INPUT, SaddleStatus.OK]
+    assert np.isnan(fit.points[:2]).all() and np.isnan(fit.shift[:2]).all()
+    # A start 1.5 px off with a 0.5 px allowance cannot reach the corner.
+    far = refine_saddle(image, centre[None] + [1.5, 0.0], 5.0, max_shift=0.5)
+    assert far.status[0] == SaddleStatus.LEFT_WINDOW
+    with pytest.raises(ValueError, match="image"):
+        refine_saddle(image[None], centre[None], 5.0)
+    with pytest.raises(ValueError, match="points"):
+        refine_saddle(image, centre, 5.0)
+    with pytest.raises(ValueError, match="half_window"):
+        refine_saddle(image, centre[None], [5.0, 4.0])
+    with pytest.raises(ValueError, match="gradient"):
+        refine_saddle(image, centre[None], 5.0, gradient=np.zeros(2))
