@@ -1,0 +1,239 @@
+"""The validation report's figures, after the paper (Barone et al. 2018), as PNG bytes.
+
+- ``views``: each view with the detected (yellow) and re-projected (red) corners (Fig. 6);
+- ``residuals``: the reprojection residual scatter and the x-error histogram with a
+  normality test (Fig. 7);
+- ``rig``: camera, mirror, and the true and recovered board poses in 3D (Fig. 8);
+- ``throughput``: FP/BP points per second against n (Fig. 4).
+
+Figures are drawn with matplotlib's object API on an Agg canvas (no pyplot, no display,
+no global backend state). Pixels follow OpenCV (centres at integers); 3D plots are in
+the camera frame, millimetres.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure as MplFigure
+
+DPI = 110
+DETECTED = "#ffd400"
+REPROJECTED = "#e8141c"
+
+
+def png(fig: MplFigure) -> bytes:
+    """Render a matplotlib figure to PNG bytes."""
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
+
+
+def views(images, detected, reprojected, ids, margin_px: float = 12.0, columns: int = 5) -> bytes:
+    """Fig. 6: a grid of crops, one per view, around the board's corners.
+
+    images: list of 2-D arrays (any dtype; shown with their own min..max); detected,
+    reprojected: lists of (N, 2) pixel arrays (NaN rows, or None for a missing view, are
+    skipped); ids: view names.
+    """
+    n = len(images)
+    if n == 0:
+        raise ValueError("images: no views to draw")
+    columns = min(columns, n)
+    rows = math.ceil(n / columns)
+    fig = MplFigure(figsize=(2.6 * columns, 2.4 * rows + 0.4))
+    for k, (img, det, rep, name) in enumerate(zip(images, detected, reprojected, ids)):
+        ax = fig.add_subplot(rows, columns, k + 1)
+        pts = [p for p in (det, rep) if p is not None]
+        pts = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in pts]) if pts else np.empty((0, 2))
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        h, w = img.shape[:2]
+        if len(pts):
+            x0, y0 = np.maximum(pts.min(axis=0) - margin_px, 0)
+            x1, y1 = np.minimum(pts.max(axis=0) + margin_px, (w - 1, h - 1))
+        else:
+            x0, y0, x1, y1 = 0, 0, w - 1, h - 1
+        ix0, iy0, ix1, iy1 = int(x0), int(y0), int(math.ceil(x1)) + 1, int(math.ceil(y1)) + 1
+        crop = np.asarray(img)[iy0:iy1, ix0:ix1]
+        if crop.ndim == 3:
+            crop = crop.mean(axis=2)
+        ax.imshow(crop, cmap="gray", interpolation="nearest",
+                  extent=(ix0 - 0.5, ix1 - 0.5, iy1 - 0.5, iy0 - 0.5))
+        if det is not None:
+            d = np.asarray(det, float).reshape(-1, 2)
+            ax.plot(d[:, 0], d[:, 1], "o", ms=4, mfc="none", mec=DETECTED, mew=1.0, label="detected")
+        if rep is not None:
+            r = np.asarray(rep, float).reshape(-1, 2)
+            ax.plot(r[:, 0], r[:, 1], "+", ms=5, color=REPROJECTED, mew=0.9, label="re-projected")
+        ax.set_title(name if det is not None else f"{name} (not found)", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.95, bottom=0.6 / (2.4 * rows + 0.4), wspace=0.05, hspace=0.18)
+    return png(fig)
+
+
+def residuals(res, normality: dict) -> bytes:
+    """Fig. 7: residual scatter (left) and the x-error histogram with a normal fit (right).
+
+    res: (M, 2) reprojection residuals, detected - re-projected, px. normality: a dict
+    with "test", "statistic" and "p" (the test of the x errors), shown in the title.
+    """
+    res = np.asarray(res, float).reshape(-1, 2)
+    res = res[np.all(np.isfinite(res), axis=1)]
+    fig = MplFigure(figsize=(10, 4.2))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(res[:, 0], res[:, 1], ".", ms=3, color="#1f5fa8", alpha=0.7)
+    lim = 1.1 * float(np.max(np.abs(res))) if len(res) else 1.0
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.axhline(0, color="0.6", lw=0.6)
+    ax.axvline(0, color="0.6", lw=0.6)
+    ax.set_xlabel("x error (px)")
+    ax.set_ylabel("y error (px)")
+    ax.set_title(f"reprojection residuals ({len(res)} corners)")
+    ax = fig.add_subplot(1, 2, 2)
+    x = res[:, 0]
+    if len(x):
+        ax.hist(x, bins=max(10, min(60, int(np.sqrt(len(x))) * 2)), density=True, color="#7aa6d8", edgecolor="white")
+        mu, sd = float(np.mean(x)), float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
+        if sd > 0:
+            grid = np.linspace(x.min(), x.max(), 200)
+            ax.plot(grid, np.exp(-0.5 * ((grid - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi)),
+                    color=REPROJECTED, lw=1.4, label=f"normal fit: mean {mu:.3g}, sd {sd:.3g} px")
+            ax.legend(fontsize=8, loc="upper right")
+    ax.set_xlabel("x error (px)")
+    ax.set_ylabel("density")
+    p = normality.get("p")
+    ax.set_title(f"x errors: {normality.get('test', 'normality test')} p = "
+                 + (f"{p:.3g}" if isinstance(p, float) and math.isfinite(p) else "n/a"))
+    fig.tight_layout()
+    return png(fig)
+
+
+def rig(center, radius, board_points, true_poses, est_poses, image_size=None, K=None) -> bytes:
+    """Fig. 8: camera (origin, with its image frustum), mirror, true and recovered boards.
+
+    center (3,), radius: the recovered mirror (mm); board_points: (N, 3) board-frame
+    corners; true_poses / est_poses: lists of (R (3,3), t (3,)) or None for a view
+    without an estimate. K and image_size (w, h), when given, draw the camera frustum.
+    Drawn with the camera's -y axis up (OpenCV's y points down).
+    """
+    def up(p):  # camera frame (x, y, z) -> plot axes (x, z, -y)
+        p = np.asarray(p, float)
+        return p[..., 0], p[..., 2], -p[..., 1]
+
+    fig = MplFigure(figsize=(8, 7))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    c = np.asarray(center, float)
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 30), np.linspace(0, np.pi, 16))
+    sphere = np.stack([c[0] + radius * np.cos(u) * np.sin(v), c[1] + radius * np.sin(u) * np.sin(v),
+                       c[2] + radius * np.cos(v)], axis=-1)
+    ax.plot_wireframe(*up(sphere), color="0.55", lw=0.4)
+    if K is not None and image_size is not None:
+        w, h = image_size
+        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [w - 0.5, h - 0.5, 1], [-0.5, h - 0.5, 1]])
+        rays = corners @ np.linalg.inv(np.asarray(K, float)).T
+        rays = 0.25 * float(np.linalg.norm(c)) * rays / rays[:, 2:3]
+        for a in rays:
+            ax.plot(*up(np.stack([np.zeros(3), a])), color="k", lw=0.8)
+        ax.plot(*up(np.vstack([rays, rays[:1]])), color="k", lw=0.8)
+    ax.scatter([0], [0], [0], color="k", s=20)
+    outline = _board_outline(np.asarray(board_points, float))
+    labelled = set()
+    for poses, color, style, label in ((true_poses, "#1a9641", "-", "true board"),
+                                       (est_poses, REPROJECTED, "--", "recovered board")):
+        for pose in poses:
+            if pose is None:
+                continue
+            R, t = pose
+            pts = outline @ np.asarray(R, float).T + np.asarray(t, float)
+            ax.plot(*up(pts), style, color=color, lw=1.1, label=None if label in labelled else label)
+            labelled.add(label)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("z (mm, optical axis)")
+    ax.set_zlabel("-y (mm)")
+    ax.view_init(elev=22, azim=-58)
+    _equal_3d(ax)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("camera (origin), mirror and board poses")
+    fig.tight_layout()
+    return png(fig)
+
+
+def throughput(bench: dict) -> bytes:
+    """Fig. 4: points per second against n for FP and BP (and any other series).
+
+    bench: {"n": [..], "series": {label: [seconds per call, ..]}}.
+    """
+    n = np.asarray(bench["n"], float)
+    fig = MplFigure(figsize=(6.5, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    for label, seconds in bench["series"].items():
+        s = np.asarray(seconds, float)
+        ok = np.isfinite(s) & (s > 0)
+        ax.loglog(n[ok], n[ok] / s[ok], "o-", label=label, ms=4)
+    ax.set_xlabel("n (points per call)")
+    ax.set_ylabel("throughput (points / s)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("forward and backward projection throughput")
+    fig.tight_layout()
+    return png(fig)
+
+
+def sweep(rows: list[dict], parameter: str, errors: list[str]) -> bytes:
+    """Sweep plot: each error metric (one panel each) against one swept parameter.
+
+    rows: job results with ``rows[i]["params"][parameter]`` and ``rows[i]["metrics"]``;
+    the x axis is numeric when the parameter values are numbers, else categorical.
+    """
+    columns = min(3, len(errors))
+    grid_rows = math.ceil(len(errors) / columns)
+    fig = MplFigure(figsize=(4.0 * columns, 3.4 * grid_rows))
+    values = [r["params"][parameter] for r in rows]
+    numeric = all(isinstance(v, (int, float)) for v in values)
+    labels = sorted({str(v) for v in values}, key=lambda s: [str(v) for v in values].index(s))
+    for k, metric in enumerate(errors):
+        ax = fig.add_subplot(grid_rows, columns, k + 1)
+        groups = {}
+        for r, v in zip(rows, values):
+            groups.setdefault(v if numeric else str(v), []).append(r["metrics"].get(metric))
+        xs = sorted(groups) if numeric else labels
+        for x in xs:
+            ys = [y for y in groups[x] if isinstance(y, (int, float)) and math.isfinite(y)]
+            pos = x if numeric else labels.index(x)
+            ax.plot([pos] * len(ys), ys, "o", color="#1f5fa8", alpha=0.6, ms=4)
+        med = [np.median([y for y in groups[x] if isinstance(y, (int, float)) and math.isfinite(y)] or [np.nan])
+               for x in xs]
+        ax.plot(xs if numeric else range(len(xs)), med, "-", color=REPROJECTED, lw=1)
+        if not numeric:
+            ax.set_xticks(range(len(xs)))
+            ax.set_xticklabels(xs, fontsize=7, rotation=20)
+        ax.set_xlabel(parameter)
+        ax.set_title(metric, fontsize=9)
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return png(fig)
+
+
+def _board_outline(points: np.ndarray) -> np.ndarray:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return np.array([[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0], [lo[0], lo[1], 0]])
+
+
+def _equal_3d(ax) -> None:
+    lims = np.array([ax.get_xlim3d(), ax.get_ylim3d(), ax.get_zlim3d()])
+    mid = lims.mean(axis=1)
+    half = 0.5 * float(np.max(lims[:, 1] - lims[:, 0]))
+    ax.set_xlim3d(mid[0] - half, mid[0] + half)
+    ax.set_ylim3d(mid[1] - half, mid[1] + half)
+    ax.set_zlim3d(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
