@@ -233,9 +233,10 @@ def accuracy_markdown(rows):
         z_r, z_c = RADIUS_TARGET_MM / s["radius"], CENTER_TARGET_MM / s["center"][2]
         lines += ["", f"The issue's targets for the paper scene (radius within {RADIUS_TARGET_MM} mm, centre within "
                   f"{CENTER_TARGET_MM} mm of the truth) sit at {z_r:.2f} and {z_c:.2f} standard deviations "
-                  f"(radius, depth of the centre) for {LEVELS_PX[0]} px detections: a fit meets them only by "
-                  f"chance, about {100 * (2 * stats.norm.cdf(min(z_r, z_c)) - 1):.0f} % of the time for unbiased "
-                  "independent detection errors."]
+                  f"(radius, depth of the centre) for {LEVELS_PX[0]} px detections: with unbiased, independent "
+                  f"detection errors a fit meets the tighter of the two about "
+                  f"{100 * (2 * stats.norm.cdf(min(z_r, z_c)) - 1):.0f} % of the time. A detection bias shared by "
+                  "the corners is not averaged away and moves the mirror along the degenerate direction."]
     return "\n".join(lines) + "\n"
 
 
