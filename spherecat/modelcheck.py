@@ -1,15 +1,22 @@
-"""Self-checks of the projection model, returning plain numbers for reports.
+"""Self-checks of a forward projection (FP) on a rig, returning dicts of plain numbers.
 
-- :func:`round_trip`: the paper's Section 5 test. Back-project every pixel of the
-  image, take the point ``distance`` mm along each reflected ray, forward-project it
-  and compare with the pixel.
-- :func:`reference_check`: the closed-form FP against the independent mpmath
-  brute force of :mod:`spherecat.reference`, on points seen in the image.
-- :func:`jacobian_check`: the analytic Jacobians of FP and BP against central finite
-  differences (with a Richardson step).
+The projection under test is ``project``: None for spherecat's own (``rig.project``), or
+any callable with the projector signature of :mod:`spherecat.hooks`,
+``project(rig, points (..., 3)) -> (pixels (..., 2), valid (...))`` or an object with
+``.pixels`` and ``.valid`` (a :class:`spherecat.hooks.Projector` included). The rig's
+own back-projection (BP) generates the test points.
 
-All distances in mm, errors in pixels (Euclidean norm per point) or, for Jacobians,
-relative to the largest entry of the finite-difference Jacobian of each point.
+- :func:`round_trip`: the paper's Section 5 test. BP every pixel centre of the image,
+  take the point ``distance`` mm along each reflected ray, FP it, compare with the pixel.
+- :func:`reference_check`: the FP against the independent mpmath brute force of
+  :mod:`spherecat.reference` on visible, hidden and inside-the-mirror points.
+- :func:`visibility_check`: points hidden behind the ball or inside it, which have no
+  visible reflection by geometry, must come out invalid.
+- :func:`jacobian_check`: the analytic Jacobians of ``rig.project`` and
+  ``rig.backproject`` against central finite differences (with a Richardson step).
+
+Units: mm, camera frame; errors in pixels (Euclidean norm per point) or, for Jacobians,
+relative to the largest entry of each point's finite-difference Jacobian.
 """
 
 from __future__ import annotations
@@ -17,69 +24,142 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
+from .hooks import Projector, projector
 from .mirror import SphericalMirror
 from .reference import project_reference
 from .rig import Rig
 
 
-def round_trip(rig: Rig, distance: float = 400.0) -> dict:
+def _as_projector(project) -> Projector:
+    """``project`` as a hooks.Projector (returns (pixels, valid), NaN where invalid)."""
+    if project is None:
+        return projector()
+    if isinstance(project, Projector):
+        return project
+    if not callable(project):
+        raise ValueError(f"project: must be None or a callable (rig, points), got {type(project).__name__}")
+    return Projector(getattr(project, "__name__", "custom"), project)
+
+
+def round_trip(rig: Rig, distance: float = 400.0, project=None) -> dict:
     """BP every pixel centre, FP the point ``distance`` mm along its reflected ray.
 
-    Returns dict(mean_px, max_px, n_pixels, n_hit, hit_fraction, lost, distance_mm):
+    Returns dict(distance_mm, n_pixels, n_hit, hit_fraction, lost, mean_px, max_px):
     ``n_pixels`` pixels in the image, ``n_hit`` of them whose ray hits the mirror
-    (``hit_fraction`` = n_hit / n_pixels), ``lost`` the number of hits whose point
-    did not project back (0 expected); the errors are over the others.
+    (``hit_fraction`` = n_hit / n_pixels), ``lost`` the number of hits whose point the
+    projection called invalid (0 expected); the errors are over the others.
     """
+    project = _as_projector(project)
     w, h = rig.camera.size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pix = np.stack([u.ravel(), v.ravel()], axis=-1)
     rays = rig.backproject(pix)
-    hit = rays.valid
+    hit = np.asarray(rays.valid, dtype=bool)
     points = rays.origin[hit] + distance * rays.direction[hit]
-    proj = rig.project(points)
-    err = np.linalg.norm(proj.pixels - pix[hit], axis=-1)
-    ok = proj.valid
+    back, valid = project(rig, points)
+    err = np.linalg.norm(back - pix[hit], axis=-1)
+    ok = valid & np.isfinite(err)
     return {
-        "mean_px": float(err[ok].mean()) if ok.any() else float("nan"),
-        "max_px": float(err[ok].max()) if ok.any() else float("nan"),
+        "distance_mm": float(distance),
         "n_pixels": int(len(pix)),
         "n_hit": int(hit.sum()),
         "hit_fraction": float(hit.mean()),
         "lost": int((~ok).sum()),
-        "distance_mm": float(distance),
+        "mean_px": float(err[ok].mean()) if ok.any() else float("nan"),
+        "max_px": float(err[ok].max()) if ok.any() else float("nan"),
     }
 
 
-def sample_visible_points(rig: Rig, n: int, seed: int = 0) -> np.ndarray:
+def sample_visible_points(rig: Rig, n: int, seed=0, distance=(1e-3, 1e12)) -> np.ndarray:
     """``n`` points (n, 3) seen in the image: random pixels on the mirror, each point
-    at a log-uniform distance from 1e-3 mm to 1e12 mm along the reflected ray."""
+    at a log-uniform distance in ``distance`` (lo, hi) mm along the reflected ray.
+    ``seed``: an int or a numpy Generator."""
     rng = np.random.default_rng(seed)
+    lo, hi = np.log10(distance[0]), np.log10(distance[1])
     w, h = rig.camera.size
     out = []
     while sum(len(p) for p in out) < n:
         pix = rng.uniform((-0.5, -0.5), (w - 0.5, h - 0.5), size=(4 * n, 2))
         rays = rig.backproject(pix)
-        dist = 10.0 ** rng.uniform(-3.0, 12.0, size=rays.valid.shape)
+        dist = 10.0 ** rng.uniform(lo, hi, size=rays.valid.shape)
         pts = rays.origin + dist[:, None] * rays.direction
         out.append(pts[rays.valid])
     return np.concatenate(out)[:n]
 
 
-def reference_check(rig: Rig, n: int = 150, seed: int = 0) -> dict:
-    """Closed-form FP against the mpmath brute force on ``n`` points seen in the image.
+def invisible_points(mirror: SphericalMirror, n: int, seed=0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points (n, 3) hidden behind the ball and ``n`` inside it, by construction.
 
-    Returns dict(mean_px, max_px, n, status_mismatches).
+    Hidden: the line from the camera centre through a random point inside the ball meets
+    the ball; a point on it beyond the far intersection is hidden (the segment from the
+    camera to it crosses the ball, so no reflection of it can be seen). ``seed``: an int
+    or a numpy Generator.
     """
-    pts = sample_visible_points(rig, n, seed)
-    proj = rig.project(pts)
-    ref = project_reference(pts, rig.camera, rig.mirror)
-    both = proj.valid & (ref.status == 0)
-    err = np.linalg.norm(proj.pixels[both] - ref.pixels[both], axis=-1)
-    return {
+    rng = np.random.default_rng(seed)
+    c, r = np.asarray(mirror.center, float), float(mirror.radius)
+
+    def in_ball(scale):
+        d = rng.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return c + scale * r * rng.uniform(0, 1, (n, 1)) ** (1 / 3) * d
+
+    p = in_ball(0.98)
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    pc = p @ c
+    far = pc + np.sqrt(pc**2 - (c @ c - r * r))
+    hidden = p * (far + rng.uniform(1e-3 * r, 20 * r, n))[:, None]
+    inside = in_ball(0.999)
+    return hidden, inside
+
+
+def reference_check(rig: Rig, n: int = 150, seed: int = 0, project=None, distance=(5.0, 5e4)) -> dict:
+    """The FP against the mpmath brute force on about ``n`` points: 3/5 of them seen in
+    the image (:func:`sample_visible_points`, at ``distance`` (lo, hi) mm along the
+    rays: by default 5 mm to 50 m, the range a projector must get right; spherecat's
+    own is exact from 1e-3 mm to 1e12 mm), 1/5 hidden and 1/5 inside the ball.
+
+    Returns dict(n, n_visible, disagree, mean_px, max_px): ``n_visible`` points the
+    brute force sees, ``disagree`` points on whose visibility the two differ, the pixel
+    errors where both see the point. When checking ``rig.project`` itself
+    (``project=None``) also ``status_mismatches``: points whose :class:`spherecat.Status`
+    differs from the brute force's (a hook reports only valid / invalid).
+    """
+    rng = np.random.default_rng(seed)
+    n_odd = max(1, n // 5)
+    hidden, inside = invisible_points(rig.mirror, n_odd, rng)
+    points = np.concatenate([sample_visible_points(rig, max(1, n - 2 * n_odd), rng, distance), hidden, inside])
+    ref = project_reference(points, rig.camera, rig.mirror)
+    ref_visible = (np.asarray(ref.status) == 0) & np.all(np.isfinite(ref.pixels), axis=-1)
+    pixels, valid = _as_projector(project)(rig, points)
+    both = valid & ref_visible
+    err = np.linalg.norm(pixels[both] - ref.pixels[both], axis=-1)
+    out = {
+        "n": int(len(points)),
+        "n_visible": int(ref_visible.sum()),
+        "disagree": int((valid != ref_visible).sum()),
         "mean_px": float(err.mean()) if err.size else float("nan"),
         "max_px": float(err.max()) if err.size else float("nan"),
-        "n": int(n),
-        "status_mismatches": int(np.sum(proj.status != ref.status)),
+    }
+    if project is None:
+        out["status_mismatches"] = int(np.sum(rig.project(points).status != ref.status))
+    return out
+
+
+def visibility_check(rig: Rig, n: int = 2000, seed: int = 0, project=None) -> dict:
+    """``n`` points hidden behind the ball and ``n`` inside it (:func:`invisible_points`)
+    through the FP, which must call every one invalid.
+
+    Returns dict(false_visible, hidden_accepted, hidden_n, inside_accepted, inside_n):
+    ``*_accepted`` the points of each kind called visible, ``false_visible`` their sum.
+    """
+    project = _as_projector(project)
+    hidden, inside = invisible_points(rig.mirror, n, seed)
+    _, v_hidden = project(rig, hidden)
+    _, v_inside = project(rig, inside)
+    return {
+        "false_visible": int(v_hidden.sum() + v_inside.sum()),
+        "hidden_accepted": int(v_hidden.sum()), "hidden_n": int(len(hidden)),
+        "inside_accepted": int(v_inside.sum()), "inside_n": int(len(inside)),
     }
 
 
@@ -113,12 +193,15 @@ def _rel(analytic, numeric):
 
 
 def jacobian_check(rig: Rig, n: int = 40, seed: int = 0) -> dict:
-    """Analytic Jacobians against central differences at ``n`` random points/pixels.
+    """Analytic Jacobians of ``rig.project`` and ``rig.backproject`` against central
+    differences at ``n`` random points/pixels (a projector hook has no Jacobians).
 
     Points are seen in the image at 10 mm to 10 m along the rays; the list includes
     points on the mirror axis. Returns the largest relative error of each block:
-    fp_d_points, fp_d_mirror, fp_d_intrinsics, bp_d_pixels, bp_d_mirror,
-    bp_d_intrinsics, and their maximum ``max_rel_err``.
+    points_max_rel_err, mirror_max_rel_err, intrinsics_max_rel_err (FP d_points,
+    d_mirror, d_intrinsics), bp_pixels_max_rel_err, bp_mirror_max_rel_err,
+    bp_intrinsics_max_rel_err (BP origin and direction w.r.t. pixels, mirror,
+    intrinsics), their maximum ``max_rel_err``, and ``n`` the number of FP points.
     """
     rng = np.random.default_rng(seed)
     cam, mir = rig.camera, rig.mirror
@@ -163,16 +246,16 @@ def jacobian_check(rig: Rig, n: int = 40, seed: int = 0) -> dict:
     bnum_int = _central(bp_intr, cam.intrinsics, k_steps)
 
     out = {
-        "fp_d_points": _rel(proj.d_points, num_pts),
-        "fp_d_mirror": _rel(proj.d_mirror, num_mir),
-        "fp_d_intrinsics": _rel(proj.d_intrinsics, num_int),
-        "bp_d_pixels": _rel(np.concatenate([bp.d_origin_d_pixels, bp.d_direction_d_pixels], -2),
-                            bnum_pix),
-        "bp_d_mirror": _rel(np.concatenate([bp.d_origin_d_mirror, bp.d_direction_d_mirror], -2),
-                            bnum_mir),
-        "bp_d_intrinsics": _rel(np.concatenate([bp.d_origin_d_intrinsics,
-                                                bp.d_direction_d_intrinsics], -2), bnum_int),
-        "n": int(len(pts)),
+        "points_max_rel_err": _rel(proj.d_points, num_pts),
+        "mirror_max_rel_err": _rel(proj.d_mirror, num_mir),
+        "intrinsics_max_rel_err": _rel(proj.d_intrinsics, num_int),
+        "bp_pixels_max_rel_err": _rel(np.concatenate([bp.d_origin_d_pixels, bp.d_direction_d_pixels], -2),
+                                      bnum_pix),
+        "bp_mirror_max_rel_err": _rel(np.concatenate([bp.d_origin_d_mirror, bp.d_direction_d_mirror], -2),
+                                      bnum_mir),
+        "bp_intrinsics_max_rel_err": _rel(np.concatenate([bp.d_origin_d_intrinsics,
+                                                          bp.d_direction_d_intrinsics], -2), bnum_int),
     }
-    out["max_rel_err"] = max(v for k, v in out.items() if k != "n")
+    out["max_rel_err"] = max(out.values())
+    out["n"] = int(len(pts))
     return out

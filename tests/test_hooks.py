@@ -1,0 +1,141 @@
+"""Plug-in hooks: resolution by entry point, module and file; result normalisation; and
+the worked example: the paper-literal projector, which the suite must catch accepting
+hidden and inside-the-mirror points as visible."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import spherecat as sc
+from spherecat import hooks
+from spherecat.suite import Options
+from spherecat.thresholds import check_limits, load_thresholds
+from spherecat.validate import model_checks
+
+REPO = Path(__file__).resolve().parent.parent
+EXAMPLE = REPO / "examples" / "paper_literal.py"
+
+MODULE = '''
+import numpy as np
+
+def shifted(rig, points):
+    """The default FP moved by one pixel in u."""
+    p = rig.project(points)
+    return p.pixels + np.array([1.0, 0.0]), p.valid
+
+def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0):
+    return ("called", dataset_dir, init_center, init_radius, seed)
+
+NOT_CALLABLE = 3
+'''
+
+
+@pytest.fixture
+def rig():
+    cam = sc.Camera([[1300.0, 0, 319.5], [0, 1300.0, 239.5], [0, 0, 1]], size=(640, 480))
+    return sc.Rig(cam, sc.SphericalMirror((-1.9, -8.6, 284.3), 50.0))
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """A module ``myhooks`` on sys.path, and an installed distribution (a .dist-info
+    folder) that registers its functions as entry points."""
+    (tmp_path / "myhooks.py").write_text(MODULE)
+    info = tmp_path / "myhooks_dist-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: myhooks-dist\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text(
+        "[spherecat.projectors]\nshift-one = myhooks:shifted\n\n"
+        "[spherecat.calibrators]\nmine = myhooks:calibrate\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return tmp_path
+
+
+def _visible_points(rig, n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    rays = rig.backproject(rng.uniform([0, 0], [639, 479], (4 * n, 2)))
+    keep = np.flatnonzero(rays.valid)[:n]
+    return rays.origin[keep] + 300.0 * rays.direction[keep]
+
+
+def test_entry_point_module_and_file_resolve_to_the_same_function(plugin, rig):
+    pts = _visible_points(rig)
+    expected = rig.project(pts).pixels + [1.0, 0.0]
+    for name in ("shift-one", "myhooks:shifted", f"{plugin / 'myhooks.py'}:shifted"):
+        proj = hooks.projector(name)
+        assert proj.name == name
+        px, valid = proj(rig, pts)
+        assert valid.all()
+        np.testing.assert_array_equal(px, expected)
+    assert "shift-one" in hooks.available(hooks.PROJECTORS)
+    cal = hooks.calibrator("mine")
+    assert cal("DIR", seed=5) == ("called", "DIR", None, None, 5)
+
+
+def test_default_hooks_are_spherecat_own(rig):
+    pts = _visible_points(rig)
+    px, valid = hooks.projector()(rig, pts)
+    np.testing.assert_array_equal(px, rig.project(pts).pixels)
+    assert hooks.projector().name == "default" and hooks.calibrator(None).name == "default"
+
+
+def test_unknown_or_broken_hooks_raise_clear_errors(plugin):
+    with pytest.raises(ValueError, match="not a registered projector.*available: default"):
+        hooks.projector("nonesuch")
+    with pytest.raises(ValueError, match="cannot import module 'no_such_module'"):
+        hooks.projector("no_such_module:f")
+    with pytest.raises(ValueError, match="has no attribute 'missing'"):
+        hooks.projector("myhooks:missing")
+    with pytest.raises(ValueError, match="not callable"):
+        hooks.calibrator("myhooks:NOT_CALLABLE")
+    with pytest.raises(ValueError, match="no such file"):
+        hooks.projector(f"{plugin / 'absent.py'}:f")
+
+
+def test_projector_results_are_normalised_and_checked(rig):
+    pts = _visible_points(rig, 10)
+
+    class Result:
+        def __init__(self, pixels, valid):
+            self.pixels, self.valid = pixels, valid
+
+    def as_object(rig, points):
+        p = rig.project(points)
+        return Result(p.pixels, np.arange(len(points)) % 2 == 0)
+
+    px, valid = hooks.Projector("obj", as_object)(rig, pts)
+    assert valid.tolist() == [True, False] * 5
+    assert np.isnan(px[~valid]).all() and np.isfinite(px[valid]).all()
+    with pytest.raises(ValueError, match="projector 'bad'.*expected"):
+        hooks.Projector("bad", lambda rig, points: (np.zeros((3, 2)), np.ones(3, bool)))(rig, pts)
+
+
+def test_paper_literal_agrees_on_visible_points(rig):
+    literal = hooks.projector(f"{EXAMPLE}:project")
+    pts = _visible_points(rig, 200, seed=3)
+    px, valid = literal(rig, pts)
+    assert valid.all()
+    np.testing.assert_allclose(px, rig.project(pts).pixels, atol=1e-8)
+
+
+def test_suite_catches_the_paper_literal_projector(rig):
+    """The paper's "smallest positive lambda" rule returns a pixel for points hidden
+    behind the mirror and inside it; the model checks count them, and the threshold
+    on model.visibility.false_visible fails, while spherecat's own projector passes."""
+    opts = Options(reference_sample=20, jacobian_sample=10, visibility_sample=300)
+    limits = load_thresholds().for_scene("quick")
+    literal = model_checks(rig, hooks.projector(f"{EXAMPLE}:project"), opts, seed=1)
+    own = model_checks(rig, hooks.projector(), opts, seed=1)
+    assert literal["visibility"]["hidden_accepted"] == 300
+    assert literal["visibility"]["inside_accepted"] == 300
+    assert own["visibility"]["false_visible"] == 0
+    assert literal["reference"]["disagree"] > 0 and own["reference"]["disagree"] == 0
+
+    def failed(mc):
+        flat = {f"model.{g}.{k}": v for g, d in mc.items() for k, v in d.items()}
+        model_limits = {k: v for k, v in limits.items() if k.startswith("model.") and "truth_fp" not in k}
+        return {c.metric for c in check_limits(flat, model_limits) if c.failed}
+
+    assert failed(literal) == {"model.visibility.false_visible", "model.reference.disagree"}
+    assert failed(own) == set()

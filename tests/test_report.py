@@ -1,0 +1,169 @@
+"""The report writer on constructed metrics: a self-contained HTML file, figures that
+match their files, strict-JSON metrics, and figures that draw what they claim."""
+
+import base64
+import json
+import re
+from html.parser import HTMLParser
+
+import cv2
+import numpy as np
+import pytest
+
+from spherecat import figures
+from spherecat.report import Figure, fmt, validation_report, write
+
+
+class _Refs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs, self.tags = [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        for name, value in attrs:
+            if name in ("src", "href", "srcset", "data", "poster", "action"):
+                self.refs.append((tag, name, value))
+
+
+def _doc():
+    nan = float("nan")
+    return {
+        "schema": "spherecat.validate/1",
+        "scene": {"name": "toy", "file": "scenes/toy.toml", "seed": 1, "overrides": {"render.spp": 8}},
+        "suite": None, "projector": "default", "calibrator": "default", "started": "2025-01-01T00:00:00",
+        "timings_s": {"model_checks": 1.0, "render": 2.0, "total": 3.5},
+        "metrics": {"calib.radius.abs_err_mm": 0.004, "calib.reproj.mean_px": 0.05, "detect.views_found": 2,
+                    "detect.views_total": 3, "model.round_trip.max_px": 1e-12, "residuals.x_normality_p": nan},
+        "truth": {"mirror": {"center": [0.0, 0.0, 300.0], "radius": 50.0}},
+        "calibration": {"mirror": {"center": [0.01, -0.02, 300.03], "radius": 50.004},
+                        "std": {"center": [0.01, 0.01, 0.02], "radius": 0.003}, "status": "converged",
+                        "message": "ok", "nfev": 12, "n_points": 96, "n_views": 2, "time_s": 0.2,
+                        "correlation_radius_center_distance": 0.99},
+        "views": [{"id": "view_000", "found": True, "reason": None, "n_corners": 48, "corner_err_mean_px": 0.02,
+                   "corner_err_max_px": 0.06, "reproj_mean_px": 0.04, "rot_err_deg": 0.01, "trans_err_mm": 0.05},
+                  {"id": "view_001", "found": False, "reason": "board not found", "n_corners": 0}],
+        "model_checks": {"round_trip": {"distance_mm": 400.0}},
+        "residuals": {"normality": {"test": "Shapiro-Wilk", "statistic": 0.99, "p": 0.4, "n": 96}},
+        "table1": [{"method": "analytic", "solve_time_s": 0.1, "speedup": 1.0, "cost": 1.0},
+                   {"method": "2-point FD, dense", "solve_time_s": 3.0, "speedup": 30.0, "cost": 1.0}],
+        "benchmark": {"n": [10, 100], "series": {"FP": [1e-5, 5e-5], "BP": [1e-6, 4e-6]}, "source": "measured"},
+        "central": {"sphere": {"reprojection": {"all": {"n": 96, "mean_px": 0.05, "max_px": 0.2, "rms_px": 0.06}}},
+                    "central": {"reprojection": {"all": {"n": 96, "mean_px": 0.3, "max_px": 1.1, "rms_px": 0.4}},
+                                "solver": "omnidir", "status": "ok", "xi": 1.2},
+                    "sphere_ahead": True, "rms_ratio": 6.7},
+        "checks": [{"metric": "calib.radius.abs_err_mm", "value": 0.004, "limit": "<= 0.02", "status": "ok"},
+                   {"metric": "detect.views_missing", "value": 1, "limit": "<= 0", "status": "FAIL"}],
+        "regression": {"baseline": "reports/toy/metrics.json",
+                       "rows": [{"metric": "calib.reproj.mean_px", "baseline": 0.04, "value": 0.05, "change": 0.01,
+                                 "allowed": 0.005, "status": "worse"}]},
+        "passed": False,
+    }
+
+
+def _figures(rng):
+    img = (rng.uniform(0, 255, (120, 160))).astype(np.uint8)
+    det = np.array([[40.0, 40.0], [80.0, 50.0], [60.0, 90.0]])
+    views = figures.views([img, img], [det, None], [det + 0.3, None], ["view_000", "view_001"])
+    res = rng.normal(0, 0.05, (96, 2))
+    resid = figures.residuals(res, {"test": "Shapiro-Wilk", "p": 0.4})
+    board = np.array([[x * 12.0, y * 12.0, 0.0] for y in range(3) for x in range(4)])
+    pose = (np.eye(3), np.array([0.0, 0.0, 150.0]))
+    rig = figures.rig([0, 0, 300.0], 50.0, board, [pose], [pose], image_size=(160, 120),
+                      K=[[200, 0, 79.5], [0, 200, 59.5], [0, 0, 1]])
+    tp = figures.throughput({"n": [10, 100], "series": {"FP": [1e-5, 5e-5], "BP": [1e-6, 4e-6]}})
+    return {name: Figure(name, f"Figure {name}", f"caption of {name}", data)
+            for name, data in (("views", views), ("residuals", resid), ("rig", rig), ("throughput", tp))}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    figs = _figures(np.random.default_rng(0))
+    doc = _doc()
+    paths = write(out, validation_report(doc, figs), doc)
+    return out, paths, figs, doc
+
+
+def test_html_is_self_contained(written):
+    out, paths, figs, _ = written
+    text = (out / "report.html").read_text()
+    parser = _Refs()
+    parser.feed(text)
+    assert parser.refs, "the report should embed its figures"
+    for tag, name, value in parser.refs:
+        assert value.startswith("data:") or value.startswith("#"), (tag, name, value[:60])
+    assert "script" not in parser.tags and "link" not in parser.tags and "iframe" not in parser.tags
+    assert "url(" not in text and "@import" not in text
+    # every figure is embedded, and the embedded bytes are the PNG files on disk
+    embedded = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
+    assert len(embedded) == len(figs)
+    on_disk = {(out / "figures" / f"{n}.png").read_bytes() for n in figs}
+    assert {base64.b64decode(e) for e in embedded} == on_disk
+    for data in on_disk:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+
+
+def test_markdown_links_exist_and_tables_are_rectangular(written):
+    out, *_ = written
+    md = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert len(links) == 4
+    for link in links:
+        assert (out / link).is_file()
+    table = []
+    for line in md.splitlines() + [""]:
+        if line.startswith("|"):
+            table.append(line)
+        elif table:
+            widths = {len(re.split(r"(?<!\\)\|", row.strip().strip("|"))) for row in table}
+            assert len(widths) == 1, table
+            table = []
+
+
+def test_metrics_json_is_strict_and_keeps_the_numbers(written):
+    out, _, _, doc = written
+
+    def reject(name):
+        raise AssertionError(f"non-strict JSON constant {name}")
+
+    back = json.loads((out / "metrics.json").read_text(), parse_constant=reject)
+    assert back["metrics"]["residuals.x_normality_p"] is None
+    assert back["metrics"]["calib.radius.abs_err_mm"] == doc["metrics"]["calib.radius.abs_err_mm"]
+    assert back["views"][1]["reason"] == "board not found"
+    assert back["passed"] is False
+
+
+def test_report_shows_failures_regression_and_central(written):
+    out, *_ = written
+    md = (out / "report.md").read_text()
+    assert md.startswith("# spherecat validation: toy (FAIL)")
+    assert "failed: detect.views_missing" in md
+    assert "| calib.reproj.mean_px | 0.04 | 0.05 |" in md
+    assert "| 2-point FD, dense | 3 | 30 | 1 |" in md
+    assert "Central baseline" in md and "| reprojection, all | 96 | 0.05 | 0.2 | 0.06 | 0.3 | 1.1 | 0.4 |" in md
+    html = (out / "report.html").read_text()
+    assert "<b>failed: detect.views_missing</b>" in html
+
+
+def _near(img_rgb, color, tol=40):
+    return np.all(np.abs(img_rgb.astype(int) - np.array(color)) < tol, axis=2).sum()
+
+
+def test_views_figure_draws_detected_yellow_and_reprojected_red():
+    img = np.full((100, 100), 128, np.uint8)
+    pts = np.array([[30.0, 30.0], [70.0, 30.0], [50.0, 70.0]])
+    def rgb(png):
+        return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+    both = rgb(figures.views([img], [pts], [pts + 2], ["v"]))
+    none = rgb(figures.views([img], [None], [None], ["v"]))
+    yellow, red = (255, 212, 0), (232, 20, 28)
+    assert _near(both, yellow) > 20 and _near(both, red) > 20
+    assert _near(none, yellow) == 0 and _near(none, red) == 0
+
+
+def test_fmt():
+    assert fmt(None) == "-" and fmt(True) == "yes" and fmt(float("nan")) == "nan"
+    assert fmt(0.0123456) == "0.01235" and fmt(3.5e-13) == "3.500e-13" and fmt(7) == "7"
