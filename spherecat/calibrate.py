@@ -76,7 +76,7 @@ from threadpoolctl import threadpool_limits
 import spherecat as sc
 from spherecat import atomic
 from spherecat.camera import INTRINSICS
-from spherecat.resection import INVALID_RESIDUAL_PX, estimate_pose, pose_points_jacobian
+from spherecat.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
 from spherecat.view import Pose
 
 #: status -> meaning. ``success`` is True only for "converged".
@@ -216,16 +216,7 @@ def check_observations(board, observations):
         if len(obs) != 3:
             raise ValueError(f"observations[{i}]: expected (view_id, pixels, mask), got {len(obs)} items")
         view_id, pixels, mask = obs
-        pixels = np.asarray(pixels, dtype=np.float64)
-        if pixels.shape != (board.n, 2):
-            raise ValueError(f"observations[{i}] ({view_id}): pixels: expected shape ({board.n}, 2), "
-                             f"got {pixels.shape}")
-        use = np.isfinite(pixels).all(axis=-1)
-        if mask is not None:
-            mask = np.asarray(mask)
-            if mask.shape != (board.n,):
-                raise ValueError(f"observations[{i}] ({view_id}): mask: expected shape ({board.n},), got {mask.shape}")
-            use &= mask.astype(bool)
+        pixels, use = check_corners(board, pixels, mask, name=f"observations[{i}] ({view_id}): ")
         checked.append((str(view_id), pixels, use))
     return checked
 

@@ -106,16 +106,21 @@ def project_residuals(rig, points_cam, pixels, jacobian=False):
     return res, visible, d_points
 
 
-def _validate(board, pixels, mask):
+def check_corners(board, pixels, mask, name=""):
+    """(pixels (N, 2) float64, usable (N,) bool) for one view's corners of ``board``.
+
+    usable = mask (None: all) and finite pixels. A wrong shape raises ValueError naming
+    the field, after ``name`` (e.g. "observations[3] (view_003): ").
+    """
     pixels = np.asarray(pixels, dtype=np.float64)
     if pixels.shape != (board.n, 2):
-        raise ValueError(f"pixels: expected shape ({board.n}, 2) for the {board.cols}x{board.rows} board, "
+        raise ValueError(f"{name}pixels: expected shape ({board.n}, 2) for the {board.cols}x{board.rows} board, "
                          f"got {pixels.shape}")
     use = np.isfinite(pixels).all(axis=-1)
     if mask is not None:
         mask = np.asarray(mask)
         if mask.shape != (board.n,):
-            raise ValueError(f"mask: expected shape ({board.n},), got {mask.shape}")
+            raise ValueError(f"{name}mask: expected shape ({board.n},), got {mask.shape}")
         use &= mask.astype(bool)
     return pixels, use
 
@@ -187,7 +192,7 @@ def estimate_pose(rig, board, pixels, mask=None) -> PoseEstimate:
     A wrong corner ordering (e.g. a handedness flip) still yields a pose, with a large
     ``rms_px``: comparing ``rms_px`` across orderings is up to the caller.
     """
-    pixels, use = _validate(board, pixels, mask)
+    pixels, use = check_corners(board, pixels, mask)
     if use.sum() < MIN_CORNERS:
         return _failure(board, f"only {int(use.sum())} usable corners (need >= {MIN_CORNERS})", int(use.sum()))
     rays = rig.backproject(pixels[use])
