@@ -14,9 +14,11 @@ Method
    corners' x is un-flipped, u -> W - 1 - u (pixel centres at integers).
 2. *Refine.* SB's own sub-pixel positions are biased under perspective and the
    mirror's shear (0.1-2.6 px). Every corner is re-refined on the original image with
-   the symmetric method of :mod:`spherecat.saddle`. Its window radius is
-   ``window_scale`` x the local corner spacing (the smallest height of the grid cells
-   around the corner), reduced where the mirror bends the edges so that their sagitta
+   the symmetric method of :mod:`spherecat.saddle`, with the edges' curvature fitted
+   per corner (``curved=True``: the mirror bends the board's lines, and a
+   straight-edge model pulls the corners towards the mirror's image centre). Its
+   window radius is ``window_scale`` x the local corner spacing (the smallest height
+   of the grid cells around the corner), reduced where the mirror bends the edges so that their sagitta
    in the window stays below ``max_sagitta_px``, and clipped to [2, 10] px
    (:func:`window_radii`). Two passes: the first fits an illumination gradient per
    corner, which an affine map over the board smooths (:func:`illumination_field`);
@@ -142,12 +144,13 @@ class DetectorSettings:
 
     window_scale: refinement window radius / local corner spacing. max_sagitta_px:
         largest sagitta of the (curved) edges within the window, which caps the
-        radius (the radius is then clipped to [2, 10] px). Curved edges pull a corner
-        towards their concave side, on the mirror's image towards its centre, by
-        about 0.011 px on the paper scene with 0.025 px of sagitta, 0.005 px with
-        0.005 px: a bias the mirror calibration turns into its radius and distance
-        (0.03-0.08 mm against 0.016-0.02 mm on the paper scene's renders), while the
-        mean corner error grows only from 0.013 to 0.018 px. Hence the small default.
+        radius (the radius is then clipped to [2, 10] px). The refinement models the
+        edges' curvature to second order (:mod:`spherecat.saddle`), so the cap only
+        guards against higher-order bending: on exact ray-traced images of the paper
+        scene a cap of 0.1 px leaves a bias towards the mirror's centre of 0.0014 px
+        and a mean error of 0.008 px, against 0.0035 and 0.024 px with a cap of
+        0.005 px (small windows cost precision and gain nothing once the curvature
+        is fitted), and recovers the mirror's radius and centre to 0.001 mm.
     max_move_px: largest accepted move from SB's estimate.
     grid_tol_px, grid_tol, grid_tol_fit: grid-consistency tolerance: with a rig,
         max(grid_tol_px, grid_tol_fit x the pose fit's RMS) on the residuals from the
@@ -162,7 +165,7 @@ class DetectorSettings:
     """
 
     window_scale: float = 0.5
-    max_sagitta_px: float = 0.005
+    max_sagitta_px: float = 0.1
     max_move_px: float = 3.0
     grid_tol: float = 0.1
     grid_tol_px: float = 0.75
@@ -531,7 +534,8 @@ def window_radii(grid: np.ndarray, spacing: np.ndarray, settings: DetectorSettin
 
     ``window_scale`` x the local spacing, but small enough that the edges' sagitta
     within the window, kappa h^2 / 2 (:func:`grid_curvature`), stays below
-    ``max_sagitta_px``: curved edges bias the centre more the larger the window.
+    ``max_sagitta_px``: what the refinement's second-order curvature model leaves
+    out grows with the window.
     Clipped to [MIN_HALF_WINDOW, MAX_HALF_WINDOW].
     """
     with np.errstate(divide="ignore"):
@@ -547,9 +551,10 @@ def _refine(img: np.ndarray, start: np.ndarray, half: np.ndarray, settings: Dete
     (:func:`illumination_field`); pass 2 refines every corner from SB's estimate with
     that map held fixed.
     """
-    first = refine_saddle(img, start, half, max_shift=settings.max_move_px)
+    first = refine_saddle(img, start, half, max_shift=settings.max_move_px, curved=True)
     field = illumination_field(start, first.gradient, first.ok)
-    return refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field), field
+    fit = refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field, curved=True)
+    return fit, field
 
 
 def _pose_model(rig, board: Board, points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray | None, float]:
@@ -601,7 +606,8 @@ def _recover(img, corners, usable, model, tol, half, field, settings) -> dict[in
     if not todo:
         return {}
     todo = np.array(todo)
-    again = refine_saddle(img, np.array(predictions), half[todo], max_shift=settings.max_move_px, gradient=field[todo])
+    again = refine_saddle(img, np.array(predictions), half[todo], max_shift=settings.max_move_px, gradient=field[todo],
+                         curved=True)
     reach = tol.ravel()[todo] * np.sqrt(1.0 + np.array(leverages))
     keep = again.ok & (np.hypot(*(again.points - predictions).T) <= reach)
     return {int(k): again.points[i] for i, k in enumerate(todo) if keep[i]}

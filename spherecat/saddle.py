@@ -8,24 +8,38 @@ the point about which the smoothed image is most nearly point-symmetric.
 Method. Around the current estimate c the smoothed image S is evaluated at a disc of
 offsets d and at their mirror images -d, and split into its even part
 E(d) = (S(c + d) + S(c - d)) / 2 and odd part O(d) = (S(c + d) - S(c - d)) / 2. For a
-point-symmetric pattern whose centre is at c + delta, seen under an illumination that
-varies linearly across the window, I = (1 + gamma . d) P, to first order
+junction whose centre is at c + delta, seen under an illumination that varies linearly
+across the window, I = (1 + gamma . d) P, to second order
 
-    O(d) = -delta . grad E(d) + (gamma . d) E(d),
+    O(d) = -delta . grad E(d) - (|d|^2 / 2) k . grad E(d) + (gamma . d) E(d),
 
-with grad E(d) = (grad S(c + d) - grad S(c - d)) / 2. Weighted linear least squares
-gives delta and gamma; c moves by delta until the step is negligible. The illumination
+with grad E(d) = (grad S(c + d) - grad S(c - d)) / 2. The middle term (fitted with
+``curved=True``) is the edges' curvature. An edge with unit normal n, tangent t and curvature kappa has the signed
+distance n . d - kappa (t . d)^2 / 2; the quadratic term is even in d and makes the
+pattern odd, by -(kappa (t . d)^2 / 2) times the derivative across the edge. That
+derivative is nonzero only near the edge, where (t . d)^2 = |d|^2 and grad E is along
+n, so one vector k with k . n_i = kappa_i describes both edges of any non-degenerate
+junction. Without the term (a straight-edge model) the fit puts the centre where the
+straight lines best matching the curved edges cross: each edge is moved by about its
+mean sagitta over the window, towards its concave side (on the mirror's image, towards
+the mirror's centre), which limits the window. Weighted linear least squares gives
+delta, k and gamma; c moves by delta until the step is negligible. The illumination
 term matters: without it a lamp's gradient across the board (0.5 % per px) biases the
 centre by several hundredths of a pixel (0.028-0.046 px mean error on Mitsuba renders
 of the paper rig, against 0.015-0.024 px with a gradient mapped over the board), and
-so does a plain saddle-point fit of a quadratic surface. The fixed point, O explained by the illumination
-term alone, is the pattern's centre whatever the junction's angles (perspective, the
-mirror's shear), because the offsets and the weights are symmetric under d -> -d and S
-is evaluated at the offsets themselves (a direct kernel sum centred on each, not an
-interpolation of a smoothed pixel grid). What remains is
+so does a plain saddle-point fit of a quadratic surface. The fixed point, O explained
+by the illumination and curvature terms alone, is the pattern's centre whatever the
+junction's angles (perspective, the mirror's shear), because the offsets and the
+weights are symmetric under d -> -d and S is evaluated at the offsets themselves (a
+direct kernel sum centred on each, not an interpolation of a smoothed pixel grid).
+Terms of the next odd order (fourth) and the smoothing's interplay with the curvature
+(about kappa sigma^2 / 2) are left out. On exact ray-traced images of the paper scene
+(squares 14-60 px, strongly bent edges) the curvature term takes the corners' mean
+error from 0.017 to 0.008 px and their bias towards the mirror's centre from 0.005 to
+0.0014 px, with windows up to half the local spacing. What remains is
 
 - the aliasing of pixel-sampled sharp edges, which falls with the window;
-- the bias of curved edges (the mirror bends the board's lines), which grows with it;
+- higher-order bending of the edges, which grows with it;
 - other edges reaching into the window,
 
 hence a window radius that the caller scales to the local corner spacing.
@@ -162,6 +176,7 @@ def refine_saddle(
     tol: float = 1e-4,
     max_shift=None,
     gradient=None,
+    curved: bool = False,
 ) -> SaddleRefinement:
     """Refine chessboard corners to the centre of point symmetry of the smoothed image.
 
@@ -180,6 +195,10 @@ def refine_saddle(
     gradient: (N, 2) illumination gradients gamma to hold fixed (relative change per
         px, e.g. a smooth fit over a whole board of a first pass's estimates); default
         None fits one per corner.
+    curved: also fit the edges' curvature vector k per corner (a nuisance parameter,
+        not returned). Removes the bias of bent edges, at some cost in precision where
+        the edges are straight, most in small windows (the mean error on exact
+        straight junctions with a 5 px window grows from below 0.01 to about 0.015 px).
 
     Returns a :class:`SaddleRefinement`. A corner that cannot be refined gets NaN and a
     status, never an exception. Raises ValueError for a non-2-D image or wrong shapes.
@@ -215,6 +234,7 @@ def refine_saddle(
             windows[h] = _window(h)
         offsets, weights, operator = windows[h]
         sqrt_w = np.sqrt(weights)[:, None]
+        half_r2 = 0.5 * np.sum(offsets**2, axis=1, keepdims=True)
         # The patch must hold the window anywhere within max_shift, plus the
         # smoothing kernel's reach (4 sigma) and a pixel of rounding.
         reach = int(np.ceil(lim + h + 4.0 * s + 1.0))
@@ -233,14 +253,17 @@ def refine_saddle(
             s_minus, g_minus = _smoothed(patch, grid, rel - offsets, s)
             even, odd = 0.5 * (s_plus + s_minus), 0.5 * (s_plus - s_minus)
             grad_even = 0.5 * (g_plus - g_minus)
+            columns = [-grad_even]
+            if curved:
+                columns.append(-half_r2 * grad_even)
             if fixed is None:
-                design = np.concatenate([-grad_even, offsets * even[:, None]], axis=1)
-                sol = np.linalg.lstsq(design * sqrt_w, odd * sqrt_w[:, 0], rcond=None)[0]
-                step, gamma[k] = sol[:2], sol[2:]
+                columns.append(offsets * even[:, None])
+                rhs = odd
             else:
-                gamma[k] = fixed[k]
                 rhs = odd - (offsets @ fixed[k]) * even
-                step = np.linalg.lstsq(-grad_even * sqrt_w, rhs * sqrt_w[:, 0], rcond=None)[0]
+            sol = np.linalg.lstsq(np.concatenate(columns, axis=1) * sqrt_w, rhs * sqrt_w[:, 0], rcond=None)[0]
+            step = sol[:2]
+            gamma[k] = sol[-2:] if fixed is None else fixed[k]
             # A step longer than the window leaves the linearisation's range.
             length = np.hypot(*step)
             if length > h:

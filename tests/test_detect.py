@@ -65,6 +65,22 @@ def test_paper_views_accurate_and_canonical(paper, paper_views):
         assert det.fit_rms_px < 0.1
 
 
+def test_bent_edges_do_not_pull_towards_the_mirror_centre(paper, paper_views):
+    # The mirror bends the board's lines, concave towards the mirror's image centre; a
+    # straight-edge corner model moves every corner that way (0.02-0.03 px mean error,
+    # 0.002 px radial bias on these views with small windows).
+    centre = paper.camera.project(paper.mirror.center)
+    err, radial = [], []
+    for _, image, true_px in paper_views:
+        det = detect_corners(image, paper.board, paper.rig)
+        out = (true_px - centre) / np.linalg.norm(true_px - centre, axis=-1, keepdims=True)
+        err.append(_errors(det, true_px))
+        radial.append(np.sum((det.corners_px - true_px) * out, axis=-1))
+    err, radial = np.concatenate(err), np.concatenate(radial)
+    assert err.mean() < 0.012 and err.max() < 0.04, (err.mean(), err.max())
+    assert abs(radial.mean()) < 0.0015, radial.mean()
+
+
 def test_blur_and_noise(paper, paper_views):
     _, image, true_px = paper_views[0]
     noisy = imaging.to_uint8(imaging.degrade(image, blur_sigma=1.0, noise_sigma=0.01, seed=5))

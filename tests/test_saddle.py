@@ -86,6 +86,60 @@ def test_perspective_board_corners(rng):
     assert err.mean() < 0.015 and err.max() < 0.025, err
 
 
+def curved_junction(shape, centre, angle1, angle2, kappa1, kappa2, dark=0.1, light=0.9):
+    """Area-averaged image of two parabolic edges crossing at centre.
+
+    Edge i runs along angle_i and bends towards its normal by kappa_i s^2 / 2 at arc
+    distance s from the centre (curvature kappa_i, 1/px there), as the mirror bends
+    the board's lines.
+    """
+    u, v = _pixel_samples(shape)
+    x, y = u - centre[0], v - centre[1]
+    sides = []
+    for angle, kappa in ((angle1, kappa1), (angle2, kappa2)):
+        along = np.cos(angle) * x + np.sin(angle) * y
+        across = np.cos(angle) * y - np.sin(angle) * x
+        sides.append(across - 0.5 * kappa * along**2)
+    return np.where(sides[0] * sides[1] > 0, light, dark).mean(axis=(-1, -2))
+
+
+@pytest.mark.parametrize("blur", [0.0, 1.0])
+def test_curved_edges(rng, blur):
+    # Curvatures of the paper scene's bent edges (sagitta 0.06-0.16 px over an 8 px
+    # window). Fitted, the curvature leaves the crossing of the curves, to the
+    # precision of a sharp junction with the extra parameters; the straight-edge model
+    # is pulled towards the concave sides by several hundredths.
+    curved, straight = [], []
+    for _ in range(8):
+        centre = np.full(2, 28.0) + rng.uniform(-0.5, 0.5, 2)
+        a1 = rng.uniform(0, np.pi)
+        a2 = a1 + rng.uniform(0.35, 0.65) * np.pi
+        k1, k2 = rng.choice([-1.0, 1.0], 2) * rng.uniform(0.002, 0.005, 2)
+        image = curved_junction((56, 56), centre, a1, a2, k1, k2)
+        if blur:
+            image = ndimage.gaussian_filter(image, blur)
+        start = (centre + rng.uniform(-1.0, 1.0, 2))[None]
+        fit = refine_saddle(image, start, 8.0, gradient=np.zeros((1, 2)), curved=True)
+        old = refine_saddle(image, start, 8.0, gradient=np.zeros((1, 2)))
+        assert fit.ok[0] and old.ok[0]
+        curved.append(np.hypot(*(fit.points[0] - centre)))
+        straight.append(np.hypot(*(old.points[0] - centre)))
+    curved, straight = np.array(curved), np.array(straight)
+    assert curved.mean() < 0.02 and curved.max() < 0.04, curved
+    assert straight.mean() > 2.0 * curved.mean(), (straight, curved)
+
+
+def test_curvature_fit_on_straight_edges(rng):
+    # Fitting a curvature that is not there costs some precision, no bias.
+    errors = []
+    for centre, image in _junctions(rng, 12):
+        start = centre + rng.uniform(-1.0, 1.0, 2)
+        fit = refine_saddle(image, start[None], 5.0, gradient=np.zeros((1, 2)), curved=True)
+        assert fit.status[0] == SaddleStatus.OK
+        errors.append(np.hypot(*(fit.points[0] - centre)))
+    assert np.mean(errors) < 0.025 and np.max(errors) < 0.05, errors
+
+
 def test_illumination_gradient(rng):
     # A lamp's gradient across the window, 0.4 % per px as on the paper scene's renders:
     # held at its known value it does not move the centre; fitted per corner it costs
