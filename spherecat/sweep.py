@@ -45,6 +45,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from spherecat.thresholds import read_toml
+
 #: Error metrics tabulated and plotted against each swept parameter.
 ERRORS = ("calib.radius.abs_err_mm", "calib.radius.err_sigma", "calib.center.err_mm", "calib.reproj.mean_px",
           "detect.corner_err.mean_px", "pose.rot_err.max_deg")
@@ -117,7 +119,7 @@ def run_job(scene_path: str, params: dict, job_dir: str, calibrator: str | None 
 
 def load_sweep_file(path: Path) -> tuple[Path, dict, str]:
     """(scene path, parameters, mode) from a file with a ``[sweep]`` table."""
-    data = _read(path)
+    data = read_toml(path, "sweep")
     table = data.get("sweep")
     if not isinstance(table, dict):
         raise ValueError(f"{path}: no [sweep] table (a scene file needs --set FIELD=V1,V2 instead)")
@@ -255,16 +257,6 @@ def _int(v) -> str:
     return "-" if not isinstance(v, (int, float)) or not math.isfinite(v) else str(int(v))
 
 
-def _read(path: Path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: invalid TOML: {exc}") from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``spherecat sweep``."""
     parser.add_argument("file", metavar="SCENE", help="a scene file (with --set), or a file with a [sweep] table")
@@ -283,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     """``spherecat sweep``: 0 when every job finished, 1 when some failed, 2 for bad input."""
     try:
         path = Path(args.file)
-        data = _read(path)
+        data = read_toml(path, "sweep")
         if "sweep" in data:
             scene, parameters, mode = load_sweep_file(path)
         else:
