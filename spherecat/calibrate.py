@@ -15,10 +15,11 @@ Jacobian
     matrix dense, so it is handed over densified; ``tr_solver="lsmr"`` takes the CSR
     matrix itself. Why exact: the problem is nearly degenerate (scaling the mirror
     about the camera while sliding every board along its rays changes the image by
-    very little; corr(r, |c|) is about 0.9996 on the paper scene), and trf's lsmr
-    subproblem solver stalls in that valley, ending millimetres from the optimum with
-    "ftol satisfied" (measured: radius 1.3-2.5 mm off, a different answer per start,
-    200-500 evaluations, against 20-40 for exact). The finite-difference alternatives
+    very little; corr(r, |c|) is 0.99 on the paper scene and 0.9999 with boards far
+    from the mirror), and trf's lsmr subproblem solver stalls in that valley, ending
+    away from the optimum with "ftol satisfied" (measured with far boards: radius
+    1.3-2.5 mm off, a different answer per start, 200-500 evaluations, against 20-40
+    for exact; with tight lsmr tolerances it converges, but 5-10x slower). The finite-difference alternatives
     (``jacobian="2-point" | "3-point"``, optionally with ``jac_sparsity``) exist to
     reproduce the paper's Table 1 (:func:`table1`).
 Bounds
