@@ -32,6 +32,14 @@ by the illumination and curvature terms alone, is the pattern's centre whatever 
 junction's angles (perspective, the mirror's shear), because the offsets and the
 weights are symmetric under d -> -d and S is evaluated at the offsets themselves (a
 direct kernel sum centred on each, not an interpolation of a smoothed pixel grid).
+Shading does move one thing: smoothing a pattern lit by (1 + gamma . x) gives, for a
+kernel of variance s^2, (1 + gamma . x) times the smoothed pattern displaced by
+-s^2 gamma, towards the dark side (since x G(x) = -s^2 G'(x)). The returned centre
+is therefore the fixed point plus (sigma^2 + 1/12) gamma: the pre-smoothing and the
+pixel's own area average (:data:`PIXEL_VARIANCE`). Uncorrected, a lamp close to the
+board (irradiance falling 2-3 % per px) moves the corners by about 0.04 px, and on
+Mitsuba renders of the paper scene it swells each board by 3.5e-5 of its size and
+leaves a radial bias of -0.005 px (-0.001 px corrected).
 Terms of the next odd order (fourth) and the smoothing's interplay with the curvature
 (about kappa sigma^2 / 2) are left out. On exact ray-traced images of the paper scene
 (squares 14-60 px, strongly bent edges) the curvature term takes the corners' mean
@@ -64,6 +72,8 @@ DEFAULT_SIGMA = 1.25
 #: Smallest ratio of the eigenvalues of the window's gradient structure tensor: below
 #: it the gradients run (nearly) one way, an edge rather than a junction.
 MIN_GRADIENT_RATIO = 0.02
+#: Variance (px^2, per axis) of a pixel's footprint, the box of an area-sampling sensor.
+PIXEL_VARIANCE = 1.0 / 12.0
 
 
 class SaddleStatus(enum.IntEnum):
@@ -278,7 +288,7 @@ def refine_saddle(
                 status[k] = SaddleStatus.OK if ok else SaddleStatus.NOT_SADDLE
                 break
         if status[k] == SaddleStatus.OK:
-            out[k] = centre
+            out[k] = centre + (s**2 + PIXEL_VARIANCE) * gamma[k]
 
     ok = status == SaddleStatus.OK
     gamma[~ok] = np.nan

@@ -81,6 +81,26 @@ def test_bent_edges_do_not_pull_towards_the_mirror_centre(paper, paper_views):
     assert abs(radial.mean()) < 0.0015, radial.mean()
 
 
+def test_close_lamp_shading_keeps_the_corners(paper, paper_views):
+    # A point lamp half a board's size above it and off its centre, as in the paper
+    # scene's lit renders: the irradiance (inverse square times cosine) multiplies the
+    # image and falls non-linearly over each board, 2-4 times from corner to corner.
+    # An affine map of the lighting gradient over the board leaves 0.011-0.015 px mean
+    # error here, bending each board's grid (exact images unshaded: 0.007 px).
+    err = []
+    for _, image, true_px in paper_views:
+        v, u = np.mgrid[0 : image.shape[0], 0 : image.shape[1]]
+        size = np.ptp(true_px, axis=0).max()
+        lamp = true_px.mean(axis=0) + 0.3 * size * np.array([1.0, 0.5])
+        height = 0.5 * size
+        irradiance = height**3 / ((u - lamp[0]) ** 2 + (v - lamp[1]) ** 2 + height**2) ** 1.5
+        det = detect_corners(image * irradiance, paper.board, paper.rig)
+        assert det.found and det.n_found == paper.board.n, det.reason
+        err.append(_errors(det, true_px))
+    err = np.concatenate(err)
+    assert err.mean() < 0.011 and err.max() < 0.04, (err.mean(), err.max())
+
+
 def test_blur_and_noise(paper, paper_views):
     _, image, true_px = paper_views[0]
     noisy = imaging.to_uint8(imaging.degrade(image, blur_sigma=1.0, noise_sigma=0.01, seed=5))

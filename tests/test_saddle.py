@@ -159,6 +159,41 @@ def test_illumination_gradient(rng):
     np.testing.assert_allclose(np.mean(fitted, axis=0), gamma, atol=0.0015)
 
 
+def lamp_lit_junction(shape, centre, angle1, angle2, lamp, height, dark=0.1, light=0.9):
+    """Area-averaged image of an X-junction under a point lamp ``height`` px above ``lamp``.
+
+    The irradiance (inverse square times the cosine of incidence) multiplies the
+    pattern at every sample, before the pixel's area average, as in a ray tracer.
+    """
+    u, v = _pixel_samples(shape)
+    x, y = u - centre[0], v - centre[1]
+    s1 = np.cos(angle1) * y - np.sin(angle1) * x
+    s2 = np.cos(angle2) * y - np.sin(angle2) * x
+    irradiance = height / ((u - lamp[0]) ** 2 + (v - lamp[1]) ** 2 + height**2) ** 1.5
+    return (np.where(s1 * s2 > 0, light, dark) * irradiance).mean(axis=(-1, -2))
+
+
+@pytest.mark.parametrize("half_window", [5.0, 8.0])
+def test_close_lamp_does_not_pull_the_centre(rng, half_window):
+    # A lamp 60 px above a point 40 px from the junction: the irradiance falls by
+    # 2-3 % per px across the window, and non-linearly. Smoothing a shaded pattern
+    # shifts it towards the dark side by the kernel's variance times the relative
+    # gradient (here about 0.04 px); the refinement must undo that.
+    size = 56
+    errors = []
+    for _ in range(10):
+        centre = np.full(2, size / 2) + rng.uniform(-0.5, 0.5, 2)
+        a1 = rng.uniform(0, np.pi)
+        a2 = a1 + rng.uniform(0.3, 0.7) * np.pi
+        heading = rng.uniform(0, 2 * np.pi)
+        lamp = centre + 40.0 * np.array([np.cos(heading), np.sin(heading)])
+        image = lamp_lit_junction((size, size), centre, a1, a2, lamp, 60.0)
+        fit = refine_saddle(image, (centre + rng.uniform(-0.5, 0.5, 2))[None], half_window, curved=True)
+        assert fit.ok[0]
+        errors.append(np.hypot(*(fit.points[0] - centre)))
+    assert np.mean(errors) < 0.02 and np.max(errors) < 0.04
+
+
 def test_noise_keeps_the_centre(rng):
     centre, image = next(_junctions(rng, 1))
     noisy = image + rng.normal(0.0, 0.02, image.shape)
