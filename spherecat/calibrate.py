@@ -684,20 +684,22 @@ TABLE1_METHODS = (
 )
 
 
-def table1(rig0, board, observations, *, methods=TABLE1_METHODS, truth=None, **kwargs) -> list[dict]:
+def table1(rig0, board, observations, *, methods=TABLE1_METHODS, truth=None, repeat=1, **kwargs) -> list[dict]:
     """The paper's Table 1: the same problem with the analytic and finite-difference Jacobians.
 
     Every run starts from the same initial poses (resection with ``rig0``, done once,
     not timed) and mirror. ``methods``: [(label, calibrate kwargs)]; the first is the
     reference: ``speedup`` is this row's solve time over the reference's (how many times
     faster the reference is), the ``d_*`` columns are differences from its optimum.
-    truth: optional SphericalMirror for error columns.
+    truth: optional SphericalMirror for error columns. repeat: runs per method, of which
+    the fastest is kept (timings on a shared machine only ever err upwards).
     Returns one dict per run (times in s, distances in px, mirror in mm).
     """
     init = initial_poses(rig0, board, observations)
     rows = []
     for label, extra in methods:
-        res = calibrate(rig0, board, observations, initial=init, **{**kwargs, **extra})
+        runs = [calibrate(rig0, board, observations, initial=init, **{**kwargs, **extra}) for _ in range(repeat)]
+        res = min(runs, key=lambda r: r.solve_time_s)
         row = {
             "method": label, "jacobian": res.jacobian, "tr_solver": res.tr_solver,
             "jac_sparsity": res.jac_sparsity,

@@ -516,12 +516,14 @@ TABLE1_RUNS = ("analytic", "2-point FD, dense")
 
 def _table1(scene, truth, detections) -> list[dict]:
     """The paper's Table 1 on this run's detections: the same calibration with the
-    analytic sparse Jacobian and with finite differences, from the same seeded start."""
+    analytic sparse Jacobian and with finite differences, from the same seeded start;
+    each timed three times, the fastest kept."""
     from spherecat.calibrate import TABLE1_METHODS, perturbed_mirror, table1
 
     rig0 = truth.rig.with_mirror(perturbed_mirror(truth.mirror, scene.seed))
     methods = [m for m in TABLE1_METHODS if m[0] in TABLE1_RUNS]
-    return table1(rig0, truth.board, _observations(truth, detections), methods=methods, truth=truth.mirror)
+    return table1(rig0, truth.board, _observations(truth, detections), methods=methods, truth=truth.mirror,
+                  repeat=3)
 
 
 def _table1_metrics(rows: list[dict]) -> dict:
