@@ -16,7 +16,7 @@ timed the same way against the 2 s target.
 
 Writes OUT/table1.md and OUT/table1.json; unless --no-accuracy, also OUT/accuracy.md and
 OUT/accuracy.json: per scene in scenes/, the uncertainty of the mirror that the fit
-reports for detection noise of 0.012 px (what the detector measured on a photoreal
+reports for detection noise of 0.015 px (what the detector measured on a photoreal
 render of the paper scene) and 0.05 px.
 """
 
@@ -43,9 +43,9 @@ SPEEDUP_TARGET = 20.0
 TIME_TARGET_S = 2.0
 RADIUS_TARGET_MM = 0.02
 CENTER_TARGET_MM = 0.1
-#: Detection noise levels (px per coordinate) for the accuracy table: 0.012 px is what
+#: Detection noise levels (px per coordinate) for the accuracy table: 0.015 px is what
 #: spherecat's detector measured on a photoreal (8-bit CCD) render of the paper scene.
-LEVELS_PX = (0.012, 0.05)
+LEVELS_PX = (0.015, 0.05)
 
 
 def problem_from_args(args):
@@ -204,7 +204,7 @@ def accuracy_markdown(rows):
         "# How well the mirror is determined",
         "",
         "Reported standard deviations (sigma^2 (J^T J)^-1 at the optimum) of a calibration on synthetic "
-        "detections of each scene's boards, scaled to a per-coordinate detection noise of 0.012 px (what "
+        "detections of each scene's boards, scaled to a per-coordinate detection noise of 0.015 px (what "
         "spherecat's detector measured on a photoreal 8-bit render of the paper scene) and 0.05 px. The "
         "covariance is validated against Monte Carlo errors in tests/test_calibrate.py.",
         "",
