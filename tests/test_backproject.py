@@ -7,6 +7,7 @@ import pytest
 
 import spherecat as sc
 from spherecat.backproject import reflect_directions
+from numdiff import central_difference
 
 MIRRORS = [
     sc.SphericalMirror((-1.9, -8.6, 284.3), 50.0),      # the paper's
@@ -112,15 +113,6 @@ def test_shapes_and_errors(paper_mirror, rng):
             reflect_directions(bad, paper_mirror)
 
 
-def _fd(fun, x0, h):
-    cols = []
-    for j in range(len(x0)):
-        e = np.zeros(len(x0))
-        e[j] = h
-        cols.append((fun(x0 + e) - fun(x0 - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 @pytest.mark.parametrize("mirror", MIRRORS, ids=["paper", "offaxis", "far"])
 def test_jacobians_against_finite_differences(mirror, rng):
     # Not unit length on purpose: the normalisation is part of the derivative.
@@ -135,10 +127,10 @@ def test_jacobians_against_finite_differences(mirror, rng):
         return cat(d, sc.SphericalMirror.from_params(params))
 
     for i in range(len(p)):
-        num = _fd(cat, p[i], 1e-7)
+        num = central_difference(cat, p[i], 1e-7)
         ana = np.concatenate([rays.d_origin_d_direction[i], rays.d_direction_d_direction[i]])
         assert np.abs(num - ana).max() <= 1e-6 * np.abs(num).max()
-        num = _fd(lambda q: cat_m(q, p[i]), mirror.params, 1e-5)
+        num = central_difference(lambda q: cat_m(q, p[i]), mirror.params, 1e-5)
         ana = np.concatenate([rays.d_origin_d_mirror[i], rays.d_direction_d_mirror[i]])
         assert np.abs(num - ana).max() <= 1e-6 * np.abs(num).max()
 

@@ -24,6 +24,7 @@ from scipy.optimize import brentq, least_squares
 
 import spherecat.camera as camera_module
 from spherecat.camera import INTRINSICS, Camera
+from numdiff import central_difference
 
 W, H = 1280, 960
 REALISTIC = (-0.3, 0.12, 1e-3, -5e-4, -0.02)
@@ -329,16 +330,6 @@ def test_unproject_broadcasts():
 
 # -------------------------------------------------------------------- Jacobians
 
-def _central(f, x, h):
-    """Central differences of f (array -> array) along each entry of x."""
-    cols = []
-    for i in range(x.shape[-1]):
-        e = np.zeros(x.shape[-1])
-        e[i] = h[i]
-        cols.append((f(x + e) - f(x - e)) / (2 * h[i]))
-    return np.stack(cols, axis=-1)
-
-
 JAC_CAMERAS = ["barrel", "skew", "pincushion", "paper"]
 INTRINSIC_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6])
 
@@ -349,10 +340,10 @@ def test_project_jacobians_match_finite_differences(name):
     pts = random_points(np.random.default_rng(6), 200, r_max=0.8)
     _, d_pts, d_int = cam.project(pts, jacobian=True)
     for i, p in enumerate(pts):
-        num = _central(cam.project, p, np.full(3, 1e-6 * p[2]))
+        num = central_difference(cam.project, p, np.full(3, 1e-6 * p[2]))
         assert np.allclose(d_pts[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
     for i, p in enumerate(pts[:40]):
-        num = _central(lambda v: Camera.from_intrinsics(v, (W, H)).project(p),
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p),
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-6, atol=1e-7 * np.abs(num).max())
 
@@ -366,9 +357,9 @@ def test_unproject_jacobians_match_finite_differences(name):
     dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
     assert valid.all()
     for i, p in enumerate(pix):
-        num = _central(lambda q: cam.unproject(q)[0], p, np.full(2, 1e-3))
+        num = central_difference(lambda q: cam.unproject(q)[0], p, np.full(2, 1e-3))
         assert np.allclose(d_pix[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-        num = _central(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p)[0],
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p)[0],
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 

@@ -17,6 +17,7 @@ from spherecat.project import Status, reflection_points
 from spherecat.reference import project_reference
 
 from conftest import paper_camera
+from numdiff import central_difference
 
 
 def _unit(v):
@@ -261,15 +262,6 @@ def test_chunks_and_shapes(paper_mirror, rng):
             reflection_points(bad, paper_mirror)
 
 
-def _fd(fun, x0, h):
-    cols = []
-    for j in range(len(x0)):
-        e = np.zeros(len(x0))
-        e[j] = h
-        cols.append((fun(x0 + e) - fun(x0 - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 def _jacobian_points(mirror, rng):
     c, r = mirror.center, mirror.radius
     a = c / np.linalg.norm(c)
@@ -291,9 +283,9 @@ def test_jacobians_against_finite_differences(seed):
     assert np.all(np.isfinite(got.d_points)) and np.all(np.isfinite(got.d_mirror))
     for i, X in enumerate(pts):
         h = 1e-5 * max(np.linalg.norm(X), np.linalg.norm(mirror.center))
-        num = _fd(lambda x: reflection_points(x, mirror).point, X, h)
+        num = central_difference(lambda x: reflection_points(x, mirror).point, X, h)
         assert np.abs(num - got.d_points[i]).max() <= 1e-6 * np.abs(num).max()
-        num = _fd(lambda p: reflection_points(X, sc.SphericalMirror.from_params(p)).point,
+        num = central_difference(lambda p: reflection_points(X, sc.SphericalMirror.from_params(p)).point,
                   mirror.params, 1e-6 * np.linalg.norm(mirror.center))
         assert np.abs(num - got.d_mirror[i]).max() <= 1e-6 * np.abs(num).max()
 
