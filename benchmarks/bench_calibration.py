@@ -11,7 +11,7 @@ N(0, sigma^2) px noise, or the detections of a rendered set DIR (DIR/detections.
 DIR/truth.json). The start: the nominal mirror perturbed (+-10 mm per axis, +-1 % radius,
 seeded), initial poses by resection, shared by every run. Each method is run ``repeat``
 times and its fastest solve is reported (least_squares only; the initial poses are not
-timed). The full :func:`spherecat.calibrate.calibrate` call, initial poses included, is
+timed). The full :func:`spherecat.calib.calibrate.calibrate` call, initial poses included, is
 timed the same way against the 2 s target.
 
 Writes OUT/table1.md and OUT/table1.json; unless --no-accuracy, also OUT/accuracy.md and
@@ -34,9 +34,9 @@ import scipy
 from scipy import stats
 from threadpoolctl import threadpool_limits
 
-from spherecat import atomic
-from spherecat import calibrate as cal
-from spherecat.scene import load_scene
+from spherecat.io import atomic
+from spherecat.calib import calibrate as cal
+from spherecat.scene.scenefile import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDUP_TARGET = 20.0
@@ -51,8 +51,8 @@ LEVELS_PX = (0.015, 0.05)
 def problem_from_args(args):
     """(rig0, board, observations, truth mirror, description)."""
     if args.dir is not None:
-        from spherecat.detect import load_detections
-        from spherecat.truth import load_truth
+        from spherecat.calib.detect import load_detections
+        from spherecat.render.truth import load_truth
 
         truth = load_truth(args.dir)
         det = load_detections(args.dir)
@@ -171,7 +171,7 @@ def table1_markdown(meta, rows, times, result, evals):
         lines.append(f"Error against the truth: radius {err_r:+.4f} mm ({err_r / result.std.radius:+.2f} sigma), "
                      f"centre {np.array2string(err_c, precision=4)} mm.")
     lines += ["", "The lsmr rows: trf's lsmr subproblem solver stalls in this problem's near-degenerate "
-              "scale valley and stops early, away from the optimum; see spherecat/calibrate.py."]
+              "scale valley and stops early, away from the optimum; see spherecat/calib/calibrate.py."]
     return "\n".join(lines) + "\n"
 
 

@@ -13,11 +13,11 @@ import sys
 
 # command -> (module, one-line help), in the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "render": ("spherecat.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
-    "detect": ("spherecat.detect", "find the chessboard corners of every view: DIR/detections.json"),
-    "calibrate": ("spherecat.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
-    "validate": ("spherecat.validate", "run the whole chain on a scene, report, and check the thresholds"),
-    "sweep": ("spherecat.sweep", "run the chain over parameter values on a Dask cluster"),
+    "render": ("spherecat.render.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
+    "detect": ("spherecat.calib.detect", "find the chessboard corners of every view: DIR/detections.json"),
+    "calibrate": ("spherecat.calib.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
+    "validate": ("spherecat.verify.validate", "run the whole chain on a scene, report, and check the thresholds"),
+    "sweep": ("spherecat.verify.sweep", "run the chain over parameter values on a Dask cluster"),
 }
 
 

@@ -14,8 +14,8 @@ Colours (linear, 0..1): checker squares ``dark`` and ``light``, the white border
 ``light``, the back of the board ``back``, everything else (the environment seen in the
 mirror or around it) ``background``. Square (a, b) of the checker area,
 a = floor(x / square), b = floor(y / square) in the board frame, is dark when a + b is
-even, the convention of :data:`spherecat.detect.DARK_PARITY`. The board's printed face
-is its -z side (see :mod:`spherecat.board`). The camera's view of the mirror is assumed
+even, the convention of :data:`spherecat.calib.detect.DARK_PARITY`. The board's printed face
+is its -z side (see :mod:`spherecat.scene.board`). The camera's view of the mirror is assumed
 unobstructed (the pose generator guarantees it).
 
 Pixel convention: OpenCV's, centres at integer (u, v); the image is (H, W), row v.
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from spherecat.detect import DARK_PARITY
+from spherecat.calib.detect import DARK_PARITY
 
 
 def _grid(n: int) -> np.ndarray:

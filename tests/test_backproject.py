@@ -1,4 +1,4 @@
-"""Backward projection geometry (spherecat.backproject) against an mpmath ray/sphere
+"""Backward projection geometry (spherecat.model.backproject) against an mpmath ray/sphere
 intersection written here, geometric identities, and central finite differences."""
 
 import mpmath
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import spherecat as sc
-from spherecat.backproject import reflect_directions
+from spherecat.model.backproject import reflect_directions
 from numdiff import central_difference
 
 MIRRORS = [

@@ -6,7 +6,7 @@ import itertools
 import numpy as np
 import pytest
 
-from spherecat.board import Board
+from spherecat.scene.board import Board
 
 
 @pytest.mark.parametrize("cols, rows, square, border", [(8, 6, 12.0, 1.0), (9, 6, 20.0, 1.5), (2, 3, 0.5, 2.0)])

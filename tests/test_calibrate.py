@@ -10,10 +10,10 @@ import pytest
 from scipy import stats
 
 import spherecat as sc
-from spherecat import calibrate as cal
-from spherecat.detect import FORMAT as DETECTIONS_FORMAT
-from spherecat.scene import load_scene
-from spherecat.truth import view_truth, write_truth
+from spherecat.calib import calibrate as cal
+from spherecat.calib.detect import FORMAT as DETECTIONS_FORMAT
+from spherecat.scene.scenefile import load_scene
+from spherecat.render.truth import view_truth, write_truth
 
 SCENES_DIR = Path(__file__).resolve().parents[1] / "scenes"
 SCENES = sorted(SCENES_DIR.glob("*.toml"))

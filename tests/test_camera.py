@@ -1,7 +1,7 @@
 """Camera model against OpenCV, finite differences and an independently written
 distortion formula.
 
-References used here, none of which share code with spherecat.camera:
+References used here, none of which share code with spherecat.model.camera:
 - cv2.projectPoints (OpenCV's pinhole + 5-term distortion; it ignores K[0, 1]);
 - cv2.omnidir.projectPoints with xi = 0, which is the same pinhole model with skew
   (but only four distortion terms, no k3);
@@ -22,8 +22,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq, least_squares
 
-import spherecat.camera as camera_module
-from spherecat.camera import INTRINSICS, Camera
+import spherecat.model.camera as camera_module
+from spherecat.model.camera import INTRINSICS, Camera
 from numdiff import central_difference
 
 W, H = 1280, 960

@@ -1,7 +1,7 @@
 """The central (unified-model) baseline against the sphere model, on the paper scene.
 
 Synthetic detections: the paper scene's 15 posed boards through the true rig's forward
-projection plus N(0, 0.05^2) px noise. The sphere model is the one spherecat.calibrate
+projection plus N(0, 0.05^2) px noise. The sphere model is the one spherecat.calib.calibrate
 fits to those detections (from a perturbed mirror); the truth is the rig and poses.
 """
 
@@ -14,10 +14,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat import calibrate as sphere_calibration
-from spherecat import central
-from spherecat.scene import load_scene
-from spherecat.truth import Truth, view_truth, write_truth
+from spherecat.calib import calibrate as sphere_calibration
+from spherecat.baseline import central
+from spherecat.scene.scenefile import load_scene
+from spherecat.render.truth import Truth, view_truth, write_truth
 
 SIGMA_PX = 0.05
 SCENE = "scenes/paper.toml"

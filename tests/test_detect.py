@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 
 import imaging
-from spherecat import detect, truth
-from spherecat.board import Board
-from spherecat.detect import CornerFlag, DetectorSettings, detect_corners, detect_dataset, load_detections
-from spherecat.resection import estimate_pose
-from spherecat.scene import load_scene
-from spherecat.view import Pose, generate_poses
+from spherecat.calib import detect
+from spherecat.render import truth
+from spherecat.scene.board import Board
+from spherecat.calib.detect import CornerFlag, DetectorSettings, detect_corners, detect_dataset, load_detections
+from spherecat.calib.resection import estimate_pose
+from spherecat.scene.scenefile import load_scene
+from spherecat.scene.posegen import Pose, generate_poses
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 MEAN_PX, MAX_PX = 0.05, 0.2

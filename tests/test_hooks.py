@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import spherecat as sc
-from spherecat import hooks
-from spherecat.suite import Options
-from spherecat.thresholds import check_limits, load_thresholds
-from spherecat.validate import model_checks
+from spherecat.verify import hooks
+from spherecat.verify.suite import Options
+from spherecat.verify.thresholds import check_limits, load_thresholds
+from spherecat.verify.validate import model_checks
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "paper_literal.py"

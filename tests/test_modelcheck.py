@@ -1,4 +1,4 @@
-"""spherecat.modelcheck on projections with known flaws: each check must measure the
+"""spherecat.verify.modelcheck on projections with known flaws: each check must measure the
 flaw built into a hook (a known pixel offset, points called visible or invalid, a
 scaled Jacobian), and the constructed hidden / inside points must be what the
 independent brute force and plain geometry say they are."""
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import spherecat as sc
-from spherecat import hooks, modelcheck
-from spherecat.reference import project_reference
+from spherecat.verify import hooks, modelcheck
+from spherecat.model.reference import project_reference
 
 OFFSET = np.array([0.3, 0.4])  # 0.5 px
 

@@ -1,6 +1,6 @@
-"""Forward projection geometry (spherecat.project): the closed form against
+"""Forward projection geometry (spherecat.model.project): the closed form against
 
-- the mpmath Fermat brute force of spherecat.reference (no shared code), on stress
+- the mpmath Fermat brute force of spherecat.model.reference (no shared code), on stress
   sets: random off-axis mirrors, near-axis, grazing at the rim, near-surface, far
   (1e6 .. 1e12 mm), and points around and behind the camera;
 - the paper's Eq. (6) in the paper's own frame, solved here with np.roots;
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import spherecat as sc
-import spherecat.project as project
-from spherecat.project import Status, reflection_points
-from spherecat.reference import project_reference
+import spherecat.model.project as project
+from spherecat.model.project import Status, reflection_points
+from spherecat.model.reference import project_reference
 
 from conftest import paper_camera
 from numdiff import central_difference

@@ -1,4 +1,4 @@
-"""The brute-force reference (spherecat.reference) against constructed ground truth:
+"""The brute-force reference (spherecat.model.reference) against constructed ground truth:
 pick a reflection point S on the mirror, reflect the camera's ray there by hand, put X
 on the reflected ray; the reference must find S again. No spherecat projection code
 is used to build the cases."""
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import spherecat as sc
-from spherecat.reference import project_reference
+from spherecat.model.reference import project_reference
 
 from conftest import paper_camera
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from spherecat.regression import Tolerance, compare, load_baseline, parse_tolerances, table
+from spherecat.verify.regression import Tolerance, compare, load_baseline, parse_tolerances, table
 
 
 def _status(rows):
@@ -69,7 +69,7 @@ def test_parse_tolerances_rejects_bad_entries():
 
 
 def test_load_baseline_from_file_or_folder(tmp_path):
-    doc = {"schema": "spherecat.validate/1", "metrics": {"a": 1.5, "b": None, "c": 2}}
+    doc = {"schema": "spherecat.verify.validate/1", "metrics": {"a": 1.5, "b": None, "c": 2}}
     (tmp_path / "metrics.json").write_text(json.dumps(doc))
     assert load_baseline(tmp_path) == {"a": 1.5, "c": 2}
     assert load_baseline(tmp_path / "metrics.json") == {"a": 1.5, "c": 2}

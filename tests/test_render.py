@@ -1,4 +1,4 @@
-"""Mitsuba rendering (spherecat.render) against independent references.
+"""Mitsuba rendering (spherecat.render.render) against independent references.
 
 - Geometry: Mitsuba's own ray tracing (scene.ray_intersect) of rays through the
   ground-truth corner pixels, reflected at Mitsuba's hit, must pass through the 3D
@@ -28,9 +28,10 @@ import pytest
 from scipy import optimize
 from scipy.spatial.transform import Rotation
 
-from spherecat import atomic, llvm, render, truth
-from spherecat.scene import load_scene, scene_from_dict
-from spherecat.view import Pose
+from spherecat.io import atomic
+from spherecat.render import llvm, render, truth
+from spherecat.scene.scenefile import load_scene, scene_from_dict
+from spherecat.scene.posegen import Pose
 
 
 def _scene(**changes):
@@ -356,7 +357,7 @@ def test_render_scene_outputs_truth_and_resume(variant, tmp_path):
 
 _KILLER = """
 import os, signal, sys
-from spherecat import render
+from spherecat.render import render
 real_replace = os.replace
 def replace(src, dst):
     if str(dst).endswith("view_001.png"):

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from spherecat import figures
-from spherecat.report import Figure, fmt, validation_report, write
+from spherecat.report import figures
+from spherecat.report.report import Figure, fmt, validation_report, write
 
 
 class _Refs(HTMLParser):
@@ -29,7 +29,7 @@ class _Refs(HTMLParser):
 def _doc():
     nan = float("nan")
     return {
-        "schema": "spherecat.validate/1",
+        "schema": "spherecat.verify.validate/1",
         "scene": {"name": "toy", "file": "scenes/toy.toml", "seed": 1, "overrides": {"render.spp": 8}},
         "suite": None, "projector": "default", "calibrator": "default", "started": "2025-01-01T00:00:00",
         "timings_s": {"model_checks": 1.0, "render": 2.0, "total": 3.5},

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spherecat.resection import estimate_pose, pose_points_jacobian
-from spherecat.scene import load_scene
+from spherecat.calib.resection import estimate_pose, pose_points_jacobian
+from spherecat.scene.scenefile import load_scene
 
 SCENES = sorted((Path(__file__).resolve().parents[1] / "scenes").glob("*.toml"))
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import spherecat as sc
-from spherecat import modelcheck
+from spherecat.verify import modelcheck
 
 from conftest import PAPER_F
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from spherecat.saddle import SaddleStatus, refine_saddle
+from spherecat.calib.saddle import SaddleStatus, refine_saddle
 
 SUB = 16
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spherecat.scene import (
+from spherecat.scene.scenefile import (
     RenderSettings,
     SceneError,
     SensorSettings,

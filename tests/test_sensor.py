@@ -1,4 +1,4 @@
-"""The camera model (spherecat.sensor) against the statistics it is configured with.
+"""The camera model (spherecat.render.sensor) against the statistics it is configured with.
 
 References: exact distributions from scipy.stats (Poisson, discretised normal) with
 chi-square goodness-of-fit tests, and sampling distributions of the mean and variance
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from spherecat.scene import SensorSettings
-from spherecat.sensor import GREY_WEIGHTS, apply_sensor, to_grey, view_rng
+from spherecat.scene.scenefile import SensorSettings
+from spherecat.render.sensor import GREY_WEIGHTS, apply_sensor, to_grey, view_rng
 
 ALPHA = 1e-3  # significance level of each test; the seeds are fixed, so no flakiness
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from spherecat import sweep
+from spherecat.verify import sweep
 
 REPO = Path(__file__).resolve().parent.parent
 

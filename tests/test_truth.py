@@ -1,4 +1,4 @@
-"""Ground truth files (spherecat.truth) and atomic writes (spherecat.atomic).
+"""Ground truth files (spherecat.render.truth) and atomic writes (spherecat.io.atomic).
 
 References: corners in the camera frame from scipy's rotations, corner pixels checked
 by back-projecting them (the inverse direction of the forward projection that made
@@ -18,9 +18,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat import atomic, truth
-from spherecat.scene import scene_from_dict
-from spherecat.view import Pose
+from spherecat.io import atomic
+from spherecat.render import truth
+from spherecat.scene.scenefile import scene_from_dict
+from spherecat.scene.posegen import Pose
 
 
 @pytest.fixture(scope="module")

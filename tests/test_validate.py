@@ -1,5 +1,5 @@
 """``spherecat validate``: the threshold logic on constructed metrics
-(spherecat.thresholds), the suite and thresholds files (spherecat.suite), the command
+(spherecat.verify.thresholds), the suite and thresholds files (spherecat.verify.suite), the command
 line's errors, and, once, the quick suite end to end (the CI check of the whole chain:
 render, detect, calibrate, compare, report)."""
 
@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from spherecat import validate
-from spherecat.suite import Options, load_suite
-from spherecat.thresholds import Limit, check_limits, checks_table, load_thresholds, merge_limits, parse_limits
+from spherecat.verify import validate
+from spherecat.verify.suite import Options, load_suite
+from spherecat.verify.thresholds import Limit, check_limits, checks_table, load_thresholds, merge_limits, parse_limits
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -196,7 +196,7 @@ def test_suite_catches_the_paper_literal_projector_end_to_end(quick_run, capsys)
 
 FAILING_CALIBRATOR = '''
 import dataclasses
-from spherecat.calibrate import calibrate_dataset
+from spherecat.calib.calibrate import calibrate_dataset
 
 def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0):
     """spherecat's calibration, reported as diverged, without a mirror."""
@@ -230,10 +230,10 @@ def test_compare_measures_constructed_errors():
     from scipy.spatial.transform import Rotation
 
     import spherecat as sc
-    from spherecat import hooks
-    from spherecat.scene import load_scene
-    from spherecat.truth import Truth, view_truth
-    from spherecat.view import Pose
+    from spherecat.verify import hooks
+    from spherecat.scene.scenefile import load_scene
+    from spherecat.render.truth import Truth, view_truth
+    from spherecat.scene.posegen import Pose
 
     scene = load_scene(REPO / "scenes" / "quick.toml")
     views = tuple(view_truth(scene.rig, scene.board, p, i) for i, p in enumerate(scene.poses))

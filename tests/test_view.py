@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from spherecat.scene import load_scene
-from spherecat.view import Pose, PoseGenerationError, generate_poses
+from spherecat.scene.scenefile import load_scene
+from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 

@@ -38,7 +38,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat.view import Pose
+from spherecat.scene.posegen import Pose
 
 #: Residual (px, per coordinate) given to the least-squares solvers for a corner whose
 #: forward projection does not exist at the trial parameters (hidden, inside the
@@ -184,7 +184,7 @@ def _failure(board, message, n_used=0):
 def estimate_pose(rig, board, pixels, mask=None) -> PoseEstimate:
     """Fit the pose of ``board`` to its detected corners seen through ``rig``.
 
-    rig: sc.Rig (camera and mirror, held fixed). board: spherecat.board.Board.
+    rig: sc.Rig (camera and mirror, held fixed). board: spherecat.scene.board.Board.
     pixels: (board.n, 2) detected corners in board order (OpenCV pixels); NaN rows are
         ignored. mask: optional (board.n,) bool, True for corners to use.
     Returns a :class:`PoseEstimate`; never raises for geometry (too few corners, rays

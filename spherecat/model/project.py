@@ -53,7 +53,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from .mirror import SphericalMirror
+from spherecat.model.mirror import SphericalMirror
 
 #: Points per internal chunk: keeps the working set in cache (a single pass over 1e6
 #: points is several times slower).

@@ -1,15 +1,15 @@
 """Self-checks of a forward projection (FP) on a rig, returning dicts of plain numbers.
 
 The projection under test is ``project``: None for spherecat's own (``rig.project``), or
-any callable with the projector signature of :mod:`spherecat.hooks`,
+any callable with the projector signature of :mod:`spherecat.verify.hooks`,
 ``project(rig, points (..., 3)) -> (pixels (..., 2), valid (...))`` or an object with
-``.pixels`` and ``.valid`` (a :class:`spherecat.hooks.Projector` included). The rig's
+``.pixels`` and ``.valid`` (a :class:`spherecat.verify.hooks.Projector` included). The rig's
 own back-projection (BP) generates the test points.
 
 - :func:`round_trip`: the paper's Section 5 test. BP every pixel centre of the image,
   take the point ``distance`` mm along each reflected ray, FP it, compare with the pixel.
 - :func:`reference_check`: the FP against the independent mpmath brute force of
-  :mod:`spherecat.reference` on visible, hidden and inside-the-mirror points.
+  :mod:`spherecat.model.reference` on visible, hidden and inside-the-mirror points.
 - :func:`visibility_check`: points hidden behind the ball or inside it, which have no
   visible reflection by geometry, must come out invalid.
 - :func:`jacobian_check`: the analytic Jacobians of ``rig.project`` and
@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
-from .hooks import Projector, projector
-from .mirror import SphericalMirror
-from .reference import project_reference
-from .rig import Rig
+from spherecat.model.camera import Camera
+from spherecat.verify.hooks import Projector, projector
+from spherecat.model.mirror import SphericalMirror
+from spherecat.model.reference import project_reference
+from spherecat.model.rig import Rig
 
 
 def _as_projector(project) -> Projector:

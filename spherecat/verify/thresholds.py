@@ -6,7 +6,7 @@ path (``calib.radius.abs_err_mm``; units in the name). A limit bounds one metric
 (``min``, ``max``); layers (the file's ``[limits]``, ``[scenes.<name>.limits]``, a suite
 run's ``[run.limits]``) are merged, a later layer winning and an empty table removing an
 inherited limit. The file's ``[regression]`` table holds the tolerances of
-:mod:`spherecat.regression`.
+:mod:`spherecat.verify.regression`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-VALIDATION_DIR = Path(__file__).resolve().parent.parent / "validation"
+VALIDATION_DIR = Path(__file__).resolve().parents[2] / "validation"
 DEFAULT_THRESHOLDS = VALIDATION_DIR / "thresholds.toml"
 
 
@@ -142,7 +142,7 @@ def load_thresholds(path: str | Path | None = None) -> Thresholds:
         [regression]
         "calib.radius.abs_err_mm" = { better = "lower", atol = 0.005, rtol = 0.5 }
     """
-    from spherecat.regression import parse_tolerances
+    from spherecat.verify.regression import parse_tolerances
 
     path = Path(path) if path is not None else DEFAULT_THRESHOLDS
     data = read_toml(path, "thresholds")

@@ -69,7 +69,7 @@ Both models are scored on the same corners by the same code, residual = observed
 predicted pixel. Regions of the mirror image: a pixel's *radial fraction* is the angle
 between its viewing ray and the direction to the (true) mirror centre over the limb
 angle ``asin(r/|c|)`` (0 at the mirror's image centre, 1 on its silhouette, the
-definition of :mod:`spherecat.view`); ``< RIM_FRACTION`` is "centre", the rest "rim".
+definition of :mod:`spherecat.scene.posegen`); ``< RIM_FRACTION`` is "centre", the rest "rim".
 
 Held-out points: the camera frame cannot be shared (the central model's frame is its
 own), but the board frame is: each model predicts held-out board-frame points with its
@@ -108,10 +108,10 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat import figures
-from spherecat.atomic import write_bytes
-from spherecat.truth import Truth, load_truth
-from spherecat.view import Pose
+from spherecat.report import figures
+from spherecat.io.atomic import write_bytes
+from spherecat.render.truth import Truth, load_truth
+from spherecat.scene.posegen import Pose
 
 #: omnidir flags by name (the order of :attr:`Attempt.flags`).
 FLAG_NAMES = {
@@ -301,7 +301,7 @@ def calibrate_central(board, observations, image_size, *, center_px=None, solver
                       min_views=MIN_VIEWS) -> CentralResult:
     """Fit the unified (Mei-Rives) model to chessboard detections.
 
-    board: :class:`~spherecat.board.Board`. observations: (V, board.n, 2) detected
+    board: :class:`~spherecat.scene.board.Board`. observations: (V, board.n, 2) detected
     pixels per view, NaN for corners not found (a list of (board.n, 2) arrays works).
     image_size: (width, height). center_px: the mirror's image centre (px), where the
     initialisation centres the image; None for the image centre. solver: "auto"
@@ -675,7 +675,7 @@ class Comparison:
 def evaluate(truth, detections, sphere, *, central=None, center_px=None) -> Comparison:
     """Score the sphere model and the central model side by side.
 
-    truth: a :class:`spherecat.truth.Truth` or the path of truth.json (or of its
+    truth: a :class:`spherecat.render.truth.Truth` or the path of truth.json (or of its
     folder). detections: the parsed detections.json ({"views": [{"id", "found",
     "corners_px" with null rows}]}) or its path. sphere: the sphere model's calibration, a
     ``CalibrationResult`` (fields ``mirror``, ``poses`` [(id, Pose)], optionally

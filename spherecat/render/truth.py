@@ -38,9 +38,9 @@ from typing import Any
 import numpy as np
 
 import spherecat as sc
-from spherecat import atomic
-from spherecat.board import Board
-from spherecat.view import Pose
+from spherecat.io import atomic
+from spherecat.scene.board import Board
+from spherecat.scene.posegen import Pose
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"

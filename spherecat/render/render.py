@@ -1,7 +1,7 @@
 """Render a scene's views with Mitsuba 3: photoreal chessboards reflected in the mirror.
 
 ``spherecat render SCENE --out DIR`` renders every view of a scene file into DIR
-(layout in :mod:`spherecat.truth`): per view a camera-model PNG, the linear EXR and a
+(layout in :mod:`spherecat.render.truth`): per view a camera-model PNG, the linear EXR and a
 record; then the contact sheet and truth.json. A killed run restarted with the same
 command keeps the views whose record matches (same scene content and settings) and
 renders the rest. Every file is written atomically.
@@ -74,8 +74,9 @@ import numpy as np
 from tqdm import tqdm
 
 import spherecat
-from spherecat import atomic, llvm, truth
-from spherecat import sensor as camera_model
+from spherecat.io import atomic
+from spherecat.render import llvm, truth
+from spherecat.render.sensor import apply_sensor, view_rng
 
 #: Bump when a change alters rendered pixels: finished views of older runs are redone.
 RENDER_VERSION = 1
@@ -139,7 +140,7 @@ _registered: set[str] = set()
 
 
 def use_variant(requested: str = "auto") -> str:
-    """Choose (see :func:`spherecat.llvm.choose_variant`), set and return the variant,
+    """Choose (see :func:`spherecat.render.llvm.choose_variant`), set and return the variant,
     registering spherecat's plugins for it."""
     variant = llvm.choose_variant(requested)
     # mitsuba is imported in functions only: the libLLVM must be chosen before it runs
@@ -559,7 +560,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         if not 0 <= i < len(scene.poses):
             raise ValueError(f"views: index {i} is out of range for {len(scene.poses)} views")
     variant = use_variant(scene.render.variant)
-    # temporary files of a killed run (see spherecat.atomic); one run per folder at a time
+    # temporary files of a killed run (see spherecat.io.atomic); one run per folder at a time
     for pattern in (".view_*.tmp", f".{truth.TRUTH_FILE}.*.tmp", f".{truth.CONTACT_SHEET}.*.tmp"):
         for stale in out_dir.glob(pattern):
             stale.unlink(missing_ok=True)
@@ -585,7 +586,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
                            f"{BACKGROUND_SPP} spp", file=sys.stderr)
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
-        dn = camera_model.apply_sensor(image, scene.sensor, camera_model.view_rng(scene.seed, i))
+        dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
         atomic.write_exr(out_dir / truth.exr_name(i), image)
         atomic.write_png(out_dir / truth.image_name(i), dn)
         elapsed = time.perf_counter() - t0
@@ -627,7 +628,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``spherecat render``: 0 on success, 2 for a bad scene or argument (nothing rendered)."""
-    from spherecat.scene import SceneError, load_scene
+    from spherecat.scene.scenefile import SceneError, load_scene
 
     overrides = {}
     if args.spp is not None:

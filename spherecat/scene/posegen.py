@@ -2,7 +2,7 @@
 
 A :class:`Pose` maps board coordinates to camera coordinates, ``X = R P + t``, with
 ``R`` given as a Rodrigues vector ``rvec`` and ``t`` as ``tvec`` in millimetres (OpenCV's
-convention). The board frame is :mod:`spherecat.board`'s; its printed face is the -z
+convention). The board frame is :mod:`spherecat.scene.board`'s; its printed face is the -z
 side, so for a board seen in the mirror ``R[:, 2]`` points away from the mirror.
 
 How :func:`generate_poses` works
@@ -78,7 +78,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat.board import Board
+from spherecat.scene.board import Board
 
 #: Radial fractions (of the limb angle) of the target rays.
 TARGET_RADIAL = (0.2, 0.75)

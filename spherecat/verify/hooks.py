@@ -13,7 +13,7 @@ Two kinds of hook, each found by name:
 - a **calibrator** replaces the mirror calibration::
 
       def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0) -> result
-      # result: like spherecat.calibrate.CalibrationResult: at least ``mirror``
+      # result: like spherecat.calib.calibrate.CalibrationResult: at least ``mirror``
       # (SphericalMirror), ``poses`` (one Pose or None per view, in truth.json order),
       # ``std`` ({"center": (3,), "radius": float}), ``residuals_px`` (M, 2),
       # ``rms_px``, ``mean_px``, ``max_px``, ``success``, ``status``, ``message``.
@@ -78,7 +78,7 @@ class Projector:
 @dataclass(frozen=True)
 class Calibrator:
     """A named calibration function with the signature of
-    :func:`spherecat.calibrate.calibrate_dataset`."""
+    :func:`spherecat.calib.calibrate.calibrate_dataset`."""
 
     name: str
     function: Callable
@@ -92,7 +92,7 @@ def _default_projector(rig, points):
 
 
 def _default_calibrator(dataset_dir, init_center=None, init_radius=None, seed=0):
-    from spherecat.calibrate import calibrate_dataset
+    from spherecat.calib.calibrate import calibrate_dataset
 
     return calibrate_dataset(dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
 

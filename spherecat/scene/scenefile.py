@@ -2,7 +2,7 @@
 
 A scene file is parsed with :mod:`tomllib` and validated completely before anything is
 built; the views are then either the explicit ``[[views.pose]]`` entries or ``count``
-poses generated from ``seed`` by :func:`spherecat.view.generate_poses` (deterministic,
+poses generated from ``seed`` by :func:`spherecat.scene.posegen.generate_poses` (deterministic,
 so they are regenerated on every load rather than cached).
 
 Every problem raises :class:`SceneError` (a ValueError) whose message reads
@@ -71,8 +71,8 @@ from typing import Any
 import numpy as np
 
 import spherecat as sc
-from spherecat.board import Board
-from spherecat.view import Pose, PoseGenerationError, generate_poses
+from spherecat.scene.board import Board
+from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
 
 
 class SceneError(ValueError):

@@ -14,7 +14,7 @@ Method
    corners' x is un-flipped, u -> W - 1 - u (pixel centres at integers).
 2. *Refine.* SB's own sub-pixel positions are biased under perspective and the
    mirror's shear (0.1-2.6 px). Every corner is re-refined on the original image with
-   the symmetric method of :mod:`spherecat.saddle`, with the edges' curvature fitted
+   the symmetric method of :mod:`spherecat.calib.saddle`, with the edges' curvature fitted
    per corner (``curved=True``: the mirror bends the board's lines, and a
    straight-edge model pulls the corners towards the mirror's image centre). Its
    window radius is ``window_scale`` x the local corner spacing (the smallest height
@@ -43,15 +43,15 @@ Method
 
 Ordering
 --------
-Corners are returned in board order, k = j*cols + i (:mod:`spherecat.board`). SB's
+Corners are returned in board order, k = j*cols + i (:mod:`spherecat.scene.board`). SB's
 order on the flipped image is one of the grid's symmetries away from it: the
 candidates are the identity, the 180-degree turn, the two mirror-image orders (the
 unflipped handedness) and, for square boards, their transposes. Each candidate is
 judged by, in turn:
 
-- *geometry* (needs a rig): :func:`spherecat.resection.estimate_pose` with the nominal
+- *geometry* (needs a rig): :func:`spherecat.calib.resection.estimate_pose` with the nominal
   rig must fit (ok, RMS <= ``max_fit_rms_px``), and the fitted board must show its
-  printed face (-z, see :mod:`spherecat.board`) to every corner's reflected ray. A
+  printed face (-z, see :mod:`spherecat.scene.board`) to every corner's reflected ray. A
   mirror-image order fits as well as the right one, with the board's back towards the
   mirror: that is what rejects it;
 - *colour*: the squares' brightness must match the board's checker pattern, square
@@ -88,11 +88,11 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from spherecat import atomic
-from spherecat.board import Board
-from spherecat.resection import estimate_pose
-from spherecat.saddle import SaddleStatus, refine_saddle
-from spherecat.view import Pose
+from spherecat.io import atomic
+from spherecat.scene.board import Board
+from spherecat.calib.resection import estimate_pose
+from spherecat.calib.saddle import SaddleStatus, refine_saddle
+from spherecat.scene.posegen import Pose
 
 #: Parity of a + b for the dark checker squares (a, b): 0 makes the square next to the
 #: board origin, between inner corners (0, 0) and (1, 1), dark, and so the four outer
@@ -148,7 +148,7 @@ class DetectorSettings:
     window_scale: refinement window radius / local corner spacing. max_sagitta_px:
         largest sagitta of the (curved) edges within the window, which caps the
         radius (the radius is then clipped to [2, 10] px). The refinement models the
-        edges' curvature to second order (:mod:`spherecat.saddle`), so the cap only
+        edges' curvature to second order (:mod:`spherecat.calib.saddle`), so the cap only
         guards against higher-order bending: on exact ray-traced images of the paper
         scene a cap of 0.1 px leaves a bias towards the mirror's centre of 0.0014 px
         and a mean error of 0.008 px, against 0.0035 and 0.024 px with a cap of
@@ -644,7 +644,7 @@ def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | N
     """
     settings = DetectorSettings() if settings is None else settings
     if not isinstance(board, Board):
-        raise ValueError(f"board: expected a spherecat.board.Board, got {type(board).__name__}")
+        raise ValueError(f"board: expected a spherecat.scene.board.Board, got {type(board).__name__}")
     img = _grey(image)
     if rig is not None and (img.shape[1], img.shape[0]) != tuple(rig.camera.size):
         w, h = rig.camera.size
@@ -754,12 +754,12 @@ class Detections:
 
 def _view_list(directory: Path, scene):
     """(rig, board, [(id, image name)], source) for a dataset folder."""
-    from spherecat.truth import CONTACT_SHEET, TRUTH_FILE, load_truth
+    from spherecat.render.truth import CONTACT_SHEET, TRUTH_FILE, load_truth
 
     truth_path = directory / TRUTH_FILE
     truth = load_truth(truth_path) if truth_path.is_file() else None
     if scene is not None:
-        from spherecat.scene import load_scene
+        from spherecat.scene.scenefile import load_scene
 
         sc_ = load_scene(scene)
         rig, board, source = sc_.rig, sc_.board, str(scene)

@@ -6,10 +6,10 @@ Millimetres, camera frame (OpenCV: x right, y down, z forward, camera centre at 
 origin), pixel centres at integer coordinates. Shapes broadcast like numpy: points
 (..., 3), pixels (..., 2), Jacobians (..., out, in). Mirror derivatives are w.r.t.
 ``(cx, cy, cz, r)``, intrinsics derivatives in the order of
-:data:`spherecat.camera.INTRINSICS`.
+:data:`spherecat.model.camera.INTRINSICS`.
 
-Both directions compose the mirror geometry (:mod:`spherecat.backproject`,
-:mod:`spherecat.project`) with :meth:`Camera.unproject` / :meth:`Camera.project`, and
+Both directions compose the mirror geometry (:mod:`spherecat.model.backproject`,
+:mod:`spherecat.model.project`) with :meth:`Camera.unproject` / :meth:`Camera.project`, and
 the Jacobians by the chain rule.
 
 Failure modes are masks and statuses, never exceptions: a pixel whose viewing ray
@@ -26,12 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backproject import CHUNK as BP_CHUNK
-from .backproject import reflect_directions
-from .camera import Camera
-from .mirror import SphericalMirror
-from .project import CHUNK as FP_CHUNK
-from .project import Status, as_array, reflection_points
+from spherecat.model.backproject import CHUNK as BP_CHUNK
+from spherecat.model.backproject import reflect_directions
+from spherecat.model.camera import Camera
+from spherecat.model.mirror import SphericalMirror
+from spherecat.model.project import CHUNK as FP_CHUNK
+from spherecat.model.project import Status, as_array, reflection_points
 
 # A visible reflection whose pixel unprojects to a direction further than this (rad)
 # from the reflection point is beyond the distortion fold (valid pixels agree to

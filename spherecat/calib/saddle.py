@@ -193,7 +193,7 @@ def refine_saddle(
     image: (H, W) grey image, any real dtype (used as float64).
     points: (N, 2) start pixels (u, v).
     half_window: scalar or (N,) disc radius of the fit, px (> 0). About half the
-        distance to the nearest other edge; :mod:`spherecat.detect` scales it to the
+        distance to the nearest other edge; :mod:`spherecat.calib.detect` scales it to the
         local corner spacing and clips it to 2-10 px.
     sigma: scalar or (N,) std of the Gaussian pre-smoothing, px (> 0); default
         :data:`DEFAULT_SIGMA`. It suppresses the aliasing of sharp pixel-sampled edges

@@ -3,7 +3,7 @@
 Unknowns, the order of ``x`` and of the covariance (``CalibrationResult.names``): the
 mirror ``(cx, cy, cz, r)`` in mm (camera frame), then per view the board -> camera pose
 ``(rvec (rad), tvec (mm))``, then optionally some camera intrinsics (in the order of
-``spherecat.camera.INTRINSICS``). The fit minimises the squared forward-projection (FP)
+``spherecat.model.camera.INTRINSICS``). The fit minimises the squared forward-projection (FP)
 reprojection error, in pixels, of every detected corner,
 ``sum_k |rig.project(R_v P_k + t_v) - u_k|^2``, with
 ``scipy.optimize.least_squares(method="trf")``.
@@ -36,7 +36,7 @@ Invisible corners
 Initialisation, in stages
     The given rig's mirror (:func:`perturbed_mirror` makes the seeded start that
     :func:`calibrate_dataset` uses by default) and each board pose from
-    :func:`spherecat.resection.estimate_pose` with that mirror (back-projection, a
+    :func:`spherecat.calib.resection.estimate_pose` with that mirror (back-projection, a
     rigid fit, then a per-view FP refinement): no pose prior. A corner whose pixel
     does not back-project onto the start's mirror cannot be matched yet (a 10 mm error
     on a 25 mm sphere moves the mirror's image by ~150 px), and pulling it in from there
@@ -75,10 +75,10 @@ from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
 import spherecat as sc
-from spherecat import atomic
-from spherecat.camera import INTRINSICS
-from spherecat.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
-from spherecat.view import Pose
+from spherecat.io import atomic
+from spherecat.model.camera import INTRINSICS
+from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
+from spherecat.scene.posegen import Pose
 
 #: status -> meaning. ``success`` is True only for "converged".
 STATUSES = {
@@ -407,7 +407,7 @@ def _derived(params, cov4):
 
 
 def initial_poses(rig0, board, observations):
-    """{id: PoseEstimate} from :func:`spherecat.resection.estimate_pose` with ``rig0``."""
+    """{id: PoseEstimate} from :func:`spherecat.calib.resection.estimate_pose` with ``rig0``."""
     views = check_observations(board, observations)
     return {view_id: estimate_pose(rig0, board, px, use) for view_id, px, use in views}
 
@@ -738,12 +738,12 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
     other's start). Views whose board was not found are skipped with the detector's
     reason. kwargs go to :func:`calibrate`. Unreadable files raise ValueError naming them.
     """
-    from spherecat.detect import load_detections
-    from spherecat.truth import load_truth
+    from spherecat.calib.detect import load_detections
+    from spherecat.render.truth import load_truth
 
     directory = Path(directory)
     if scene is not None:
-        from spherecat.scene import load_scene
+        from spherecat.scene.scenefile import load_scene
 
         s = load_scene(scene)
         camera, nominal, board = s.camera, s.mirror, s.board
@@ -800,7 +800,7 @@ def calibration_dict(result: CalibrationResult) -> dict:
 
 
 def write_calibration(result: CalibrationResult, path) -> Path:
-    """Write calib.json atomically (spherecat.atomic.write_json); returns the path."""
+    """Write calib.json atomically (spherecat.io.atomic.write_json); returns the path."""
     return atomic.write_json(Path(path), calibration_dict(result))
 
 

@@ -3,7 +3,7 @@ write a report, and exit non-zero when a metric is outside its threshold.
 
 The chain (``validate_scene``):
 
-1. model checks (:mod:`spherecat.modelcheck`, on the projector under test): the
+1. model checks (:mod:`spherecat.verify.modelcheck`, on the projector under test): the
    full-grid BP -> FP round trip, FP against the independent brute force on a sample,
    hidden and inside-the-mirror points that must come out invalid, and the Jacobians
    against finite differences;
@@ -12,7 +12,7 @@ The chain (``validate_scene``):
    per-view pose error (rotation in degrees, translation in mm), detected-vs-true corner
    error, reprojection residuals and their normality;
 4. Table 1 (analytic vs finite-difference Jacobian), the FP/BP throughput (Fig. 4) and,
-   when :mod:`spherecat.central` is present, the central (Mei unified) baseline;
+   when :mod:`spherecat.baseline.central` is present, the central (Mei unified) baseline;
 5. the report (``report.md``, ``report.html``, ``metrics.json``, ``figures/``), the
    threshold checks of ``validation/thresholds.toml`` and, with ``--baseline``, the
    regression comparison.
@@ -22,7 +22,7 @@ dotted path (``calib.radius.abs_err_mm``); thresholds and regression tolerances 
 those names. Units: mm, px, degrees, seconds, as the names say.
 
 This module is the chain, suite runs (:func:`run_suite`) and the command line; the
-thresholds live in :mod:`spherecat.thresholds`, the suite files in :mod:`spherecat.suite`.
+thresholds live in :mod:`spherecat.verify.thresholds`, the suite files in :mod:`spherecat.verify.suite`.
 """
 
 from __future__ import annotations
@@ -37,22 +37,22 @@ from pathlib import Path
 
 import numpy as np
 
-from spherecat import modelcheck
-from spherecat.suite import Options, Suite, load_suite
-from spherecat.thresholds import check_limits, checks_table, format_value, load_thresholds, merge_limits, read_toml
+from spherecat.verify import modelcheck
+from spherecat.verify.suite import Options, Suite, load_suite
+from spherecat.verify.thresholds import check_limits, checks_table, format_value, load_thresholds, merge_limits, read_toml
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = REPO_ROOT / "scenes" / "paper.toml"
 #: The committed projection benchmark (benchmarks/bench_projection.py), read for Fig. 4.
 BENCHMARK_FILE = REPO_ROOT / "reports" / "benchmark" / "projection.json"
-SCHEMA = "spherecat.validate/1"
+SCHEMA = "spherecat.verify.validate/1"
 
 
 # --------------------------------------------------------------------------- model checks
 
 
 def model_checks(rig, projector, options: Options, seed: int = 0) -> dict:
-    """Step 1: the checks of :mod:`spherecat.modelcheck` on the forward projection
+    """Step 1: the checks of :mod:`spherecat.verify.modelcheck` on the forward projection
     ``projector`` (a hooks.Projector) on ``rig``, sized by ``options``.
 
     Returns ``{"round_trip": .., "visibility": .., "reference": .., "jacobian": ..}``
@@ -97,9 +97,9 @@ class Comparison:
 def compare(truth, detections: dict, calib, projector) -> Comparison:
     """Compare detections and a calibration with the ground truth.
 
-    truth: :class:`spherecat.truth.Truth`; detections: {view id: (corners_px (N, 2) with
+    truth: :class:`spherecat.render.truth.Truth`; detections: {view id: (corners_px (N, 2) with
     NaN rows where not found, found, reason)}; calib: a CalibrationResult (see
-    :mod:`spherecat.hooks` for the fields used); projector: a hooks.Projector, used to
+    :mod:`spherecat.verify.hooks` for the fields used); projector: a hooks.Projector, used to
     re-project the board corners with the calibrated mirror and poses.
     """
     from scipy.spatial.transform import Rotation
@@ -321,9 +321,9 @@ def run_chain(scene, data_dir: Path, calibrator, steps: Steps, progress: bool = 
     board was not found; found; reason)}, calibration, render summary). Used by
     ``validate`` and by each sweep job.
     """
-    from spherecat.detect import detect_dataset
-    from spherecat.render import render_scene
-    from spherecat.truth import load_truth
+    from spherecat.calib.detect import detect_dataset
+    from spherecat.render.render import render_scene
+    from spherecat.render.truth import load_truth
 
     rendered = steps.run("render", f"render {len(scene.poses)} views", render_scene, scene, data_dir,
                          progress=progress)
@@ -385,19 +385,20 @@ def validate_scene(scene_path, out_dir, *, overrides=None, limits=None, toleranc
     reused when they match the scene); overrides: dotted scene fields; limits:
     {metric: Limit} (default: thresholds.toml for this scene's name); tolerances: the
     regression tolerances (default: thresholds.toml's); options: :class:`Options`;
-    projector, calibrator: hook names or hooks objects (see :mod:`spherecat.hooks`);
+    projector, calibrator: hook names or hooks objects (see :mod:`spherecat.verify.hooks`);
     baseline: a stored metrics.json (or its folder) to compare with. Raises ValueError
     (SceneError included) for bad input, before anything runs.
     """
     import shutil
 
-    from spherecat import hooks, report
-    from spherecat.atomic import write_json
-    from spherecat.calibrate import CalibrationResult, write_calibration
-    from spherecat.central import flatten_metrics
-    from spherecat.regression import compare as regress
-    from spherecat.regression import load_baseline
-    from spherecat.scene import load_scene
+    from spherecat.verify import hooks
+    from spherecat.report import report
+    from spherecat.io.atomic import write_json
+    from spherecat.calib.calibrate import CalibrationResult, write_calibration
+    from spherecat.baseline.central import flatten_metrics
+    from spherecat.verify.regression import compare as regress
+    from spherecat.verify.regression import load_baseline
+    from spherecat.scene.scenefile import load_scene
 
     options = options or Options()
     projector = projector if isinstance(projector, hooks.Projector) else hooks.projector(projector)
@@ -509,7 +510,7 @@ def _observations(truth, detections) -> list:
     return out
 
 
-#: Table 1's runs, by label of spherecat.calibrate.TABLE1_METHODS: the analytic sparse
+#: Table 1's runs, by label of spherecat.calib.calibrate.TABLE1_METHODS: the analytic sparse
 #: Jacobian, and the paper's comparison, finite differences without it.
 TABLE1_RUNS = ("analytic", "2-point FD, dense")
 
@@ -518,7 +519,7 @@ def _table1(scene, truth, detections) -> list[dict]:
     """The paper's Table 1 on this run's detections: the same calibration with the
     analytic sparse Jacobian and with finite differences, from the same seeded start;
     each timed three times, the fastest kept."""
-    from spherecat.calibrate import TABLE1_METHODS, perturbed_mirror, table1
+    from spherecat.calib.calibrate import TABLE1_METHODS, perturbed_mirror, table1
 
     rig0 = truth.rig.with_mirror(perturbed_mirror(truth.mirror, scene.seed))
     methods = [m for m in TABLE1_METHODS if m[0] in TABLE1_RUNS]
@@ -539,8 +540,9 @@ def _table1_metrics(rows: list[dict]) -> dict:
 def _central(data_dir: Path, calib):
     """The central baseline on this run's detections: (its metrics dict, its figure or
     None). A failed sphere calibration or a failed central fit is reported, not raised."""
-    from spherecat import central, figures
-    from spherecat.report import Figure
+    from spherecat.baseline import central
+    from spherecat.report import figures
+    from spherecat.report.report import Figure
 
     if calib.mirror is None:
         return {"message": f"not run: the sphere calibration failed ({calib.status})"}, None
@@ -549,7 +551,7 @@ def _central(data_dir: Path, calib):
     except ValueError as exc:
         return {"message": f"not run: {exc}"}, None
     fig = Figure("central", "Residuals across the image: sphere model and central model",
-                 "Drawn by `spherecat.central.residual_figure`: each detected corner at its pixel, coloured by its "
+                 "Drawn by `spherecat.baseline.central.residual_figure`: each detected corner at its pixel, coloured by its "
                  "reprojection distance, and the held-out points by their prediction error, one colour scale per row "
                  "for both models; dotted: the centre/rim boundary, dashed: the mirror's outline.",
                  figures.png(central.residual_figure(comparison)))
@@ -559,8 +561,8 @@ def _central(data_dir: Path, calib):
 def _figures(scene, truth, data_dir: Path, cmp: Comparison, doc: dict) -> dict:
     import cv2
 
-    from spherecat import figures
-    from spherecat.report import Figure
+    from spherecat.report import figures
+    from spherecat.report.report import Figure
 
     images = [cv2.imread(str(data_dir / v.image), cv2.IMREAD_UNCHANGED) for v in truth.views]
     out = {
@@ -601,7 +603,7 @@ def run_suite(suite: Suite, out_dir, *, projector=None, calibrator=None, baselin
     """Run every scene of a suite into ``out_dir/<run name>/`` and write
     ``out_dir/suite.md`` and ``suite.json``. ``baseline``: a folder holding an earlier
     run of the same suite (``<run name>/metrics.json`` each)."""
-    from spherecat.atomic import write_bytes, write_json
+    from spherecat.io.atomic import write_bytes, write_json
 
     out_dir = Path(out_dir)
     base = Path(baseline) if baseline is not None else None
@@ -672,8 +674,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``spherecat validate``: 0 when every check passes, 1 when any fails (a table of
     the failures on stderr), 2 for bad input."""
-    from spherecat.regression import table as regression_table
-    from spherecat.scene import parse_override
+    from spherecat.verify.regression import table as regression_table
+    from spherecat.scene.scenefile import parse_override
 
     try:
         if args.suite and (args.scene or args.overrides):

@@ -1,6 +1,6 @@
 """Validation suites: reading ``validation/NAME.toml`` into a :class:`Suite`, the scenes
 (``[[run]]``, with overrides and per-run limits), thresholds and :class:`Options` that
-:func:`spherecat.validate.run_suite` runs. Paths in a suite file are relative to it.
+:func:`spherecat.verify.validate.run_suite` runs. Paths in a suite file are relative to it.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from spherecat.thresholds import VALIDATION_DIR, Thresholds, load_thresholds, parse_limits, read_toml
+from spherecat.verify.thresholds import VALIDATION_DIR, Thresholds, load_thresholds, parse_limits, read_toml
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """An independent brute-force forward projection, for checking the closed form.
 
-It shares no code with :mod:`spherecat.project` (only its :class:`Status` codes).
+It shares no code with :mod:`spherecat.model.project` (only its :class:`Status` codes).
 Fermat's principle: the reflection point S of a point X is the point of the sphere
 |S - c| = r that minimises the optical path ``|S - O| + |S - X|`` (O the camera
 centre, the origin). S is parametrised by a gnomonic chart of the sphere around a
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import mpmath
 import numpy as np
 
-from .project import Status
+from spherecat.model.project import Status
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from spherecat.atomic import write_bytes, write_json
+from spherecat.io.atomic import write_bytes, write_json
 
 
 @dataclass(frozen=True)
@@ -200,7 +200,7 @@ h1{border-bottom:2px solid #444}h2{border-bottom:1px solid #ccc;margin-top:1.6em
 # --------------------------------------------------------------------------- validation report
 
 
-#: Table 1's columns in the report (spherecat.calibrate.table1's row keys).
+#: Table 1's columns in the report (spherecat.calib.calibrate.table1's row keys).
 TABLE1_COLUMNS = ("method", "status", "solve_time_s", "speedup", "nfev", "n_residual_calls", "cost", "d_cost_rel",
                   "rms_px", "max_px", "min_px", "d_radius")
 
@@ -275,7 +275,7 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
         "Back-projection of every pixel centre, a point "
         f"{fmt(mc.get('round_trip', {}).get('distance_mm'))} mm along each reflected ray, and its forward "
         "projection (the paper's Section 5); FP against the independent brute force "
-        "(`spherecat.reference`, Fermat's principle in mpmath) on a sample; points hidden behind the mirror "
+        "(`spherecat.model.reference`, Fermat's principle in mpmath) on a sample; points hidden behind the mirror "
         "and inside it, which must come out invalid; the analytic Jacobians against finite differences."
     )
     rep.table(["metric", "value"], [[k, v] for k, v in m.items() if k.startswith("model.")], align="lr")
@@ -344,7 +344,7 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
 
 
 def _central_section(rep: Report, central: dict) -> None:
-    """The layout of :func:`spherecat.central.compare`'s dict: one row per data set and
+    """The layout of :func:`spherecat.baseline.central.compare`'s dict: one row per data set and
     mirror region, the two models' errors side by side."""
     if "sphere" not in central or "central" not in central:
         rep.paragraph(str(central.get("message", "The central baseline did not run.")))

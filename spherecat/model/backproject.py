@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mirror import SphericalMirror
-from .project import as_array
+from spherecat.model.mirror import SphericalMirror
+from spherecat.model.project import as_array
 
 #: Directions per internal chunk. BP does little arithmetic per direction, so memory
 #: traffic dominates: 8192 keeps the working set of a chunk (the camera's included)

@@ -62,7 +62,7 @@ def apply_sensor(radiance: np.ndarray, settings, rng: np.random.Generator | None
     Parameters
     ----------
     radiance : (H, W, 3) RGB or (H, W) grey, linear
-    settings : SensorSettings (``spherecat.scene``): model, bits, exposure, full_well,
+    settings : SensorSettings (``spherecat.scene.scenefile``): model, bits, exposure, full_well,
         shot_noise, read_noise (e-), gain (DN/e-), black_level (DN), blur_sigma (px)
     rng : numpy Generator for the noise; required for the ``ccd`` model with noise.
 

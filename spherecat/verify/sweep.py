@@ -45,7 +45,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from spherecat.thresholds import read_toml
+from spherecat.verify.thresholds import read_toml
 
 #: Error metrics tabulated and plotted against each swept parameter.
 ERRORS = ("calib.radius.abs_err_mm", "calib.radius.err_sigma", "calib.center.err_mm", "calib.reproj.mean_px",
@@ -103,9 +103,9 @@ def run_job(scene_path: str, params: dict, job_dir: str, calibrator: str | None 
     (resuming) into ``job_dir/renders``, detected, calibrated and compared with the
     truth. Returns {"params", "metrics", "timings_s", "render"}; the caller writes
     result.json."""
-    from spherecat import hooks
-    from spherecat.scene import load_scene
-    from spherecat.validate import Steps, compare, run_chain
+    from spherecat.verify import hooks
+    from spherecat.scene.scenefile import load_scene
+    from spherecat.verify.validate import Steps, compare, run_chain
 
     scene = load_scene(scene_path, overrides=params)
     steps = Steps(3, quiet=True)
@@ -143,8 +143,8 @@ def sweep(scene_path, parameters: dict, out_dir, *, mode="grid", scheduler=None,
     that failed has "error" instead of "metrics". Raises ValueError for bad input,
     which is checked (every parameter set builds a valid scene) before any job runs.
     """
-    from spherecat.atomic import write_json
-    from spherecat.scene import load_scene
+    from spherecat.io.atomic import write_json
+    from spherecat.scene.scenefile import load_scene
 
     scene_path = Path(scene_path).resolve()
     out_dir = Path(out_dir)
@@ -208,9 +208,9 @@ def _run_on_dask(scene_path, pending, out_dir, scheduler, workers, calibrator, p
 
 
 def _write_summary(out_dir: Path, scene_path: Path, parameters: dict, mode: str, results: list[dict]) -> None:
-    from spherecat import figures
-    from spherecat.report import Figure, Report, write
-    from spherecat.validate import display_path
+    from spherecat.report import figures
+    from spherecat.report.report import Figure, Report, write
+    from spherecat.verify.validate import display_path
 
     rep = Report(f"spherecat sweep: {scene_path.name}")
     ok = [r for r in results if "metrics" in r]

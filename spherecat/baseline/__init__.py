@@ -1,0 +1,1 @@
+"""The central baseline that the sphere model is measured against."""

@@ -1,0 +1,1 @@
+"""Scene descriptions: the chessboard, pose generation and scene files."""
