@@ -207,10 +207,10 @@ BAD = [
     ("set", "views.pose", [{"rvecc": [0, 0, 0], "tvec": [0, 0, 100]}], "views.pose[0].rvecc", "did you mean 'rvec'"),
     # out-of-range values
     ("set", "camera.width", 0, "camera.width", ">= 1"),
-    ("set", "camera.fx", 0.0, "camera.fx", "> 0"),
-    ("set", "camera.fy", -5.0, "camera.fy", "> 0"),
+    ("set", "camera.fx", 0.0, "camera.fx", ">= 6.4", "field of view"),
+    ("set", "camera.fy", -5.0, "camera.fy", ">= 6.4"),
     ("set", "camera.cx", float("nan"), "camera.cx", "finite"),
-    ("set", "mirror.radius", 0.0, "mirror.radius", "> 0"),
+    ("set", "mirror.radius", 0.0, "mirror.radius", ">= 0.1"),
     ("set", "render.spp", 0, "render.spp", ">= 1"),
     ("set", "render.margin_px", -1, "render.margin_px", ">= 0"),
     ("set", "render.mirror", "silver", "render.mirror", "'aluminium'"),
@@ -218,7 +218,7 @@ BAD = [
     ("set", "camera.sensor.bits", 12, "camera.sensor.bits", "8 or 16"),
     ("set", "camera.sensor.read_noise", -1.0, "camera.sensor.read_noise", ">= 0"),
     ("set", "camera.sensor.exposure", 0.0, "camera.sensor.exposure", "> 0"),
-    ("set", "camera.sensor.full_well", 0.0, "camera.sensor.full_well", "> 0"),
+    ("set", "camera.sensor.full_well", 0.0, "camera.sensor.full_well", ">= 1"),
     ("set", "camera.sensor.blur_sigma", -0.5, "camera.sensor.blur_sigma", ">= 0"),
     ("set", "camera.sensor.model", "cdd", "camera.sensor.model", "did you mean 'ccd'"),
     ("set", "board.border", 0.5, "board.border", ">= 1"),
@@ -228,7 +228,7 @@ BAD = [
     ("set", "views.distance", [0.0, 100.0], "views.distance", "0 < near"),
     ("set", "views.max_tilt_deg", 95.0, "views.max_tilt_deg", "<= 80"),
     ("set", "seed", -1, "seed", ">= 0"),
-    ("set", "name", " ", "name", "empty"),
+    ("set", "name", " ", "name", "plain name"),
     # impossible geometry
     ("set", "mirror.center", [0.0, 0.0, 30.0], "mirror.center", "inside the mirror"),
     ("set", "mirror.center", [0.0, 0.0, -300.0], "mirror.center", "in front of the camera"),
@@ -258,3 +258,179 @@ def test_pose_count_must_match_explicit_poses(tmp_path, quick_data):
 def test_scene_from_dict_names_its_source(quick_data):
     with pytest.raises(SceneError, match=r"^sweep\[3\]: render\.spp: must be >= 1"):
         scene_from_dict(_set(quick_data, "render.spp", 0), source="sweep[3]")
+
+
+# --------------------------------------------------------------- names (issue 9, item 2)
+
+
+@pytest.mark.parametrize("name", ["/etc", "../escaped_run", "a/b", "a\\b", "..", ".", ".hidden", "a..b", "",
+                                  "-rf", "x" * 65, "caf\u00e9", "tab\tname"])
+def test_name_must_be_a_plain_name(tmp_path, quick_data, name):
+    """The name becomes out/<name> without --out: a path, '..' or a hidden name is refused."""
+    _expect(_write(tmp_path, _set(quick_data, "name", name)), "name", "plain name")
+
+
+@pytest.mark.parametrize("name", ["quick", "paper_ideal", "run-2.v1", "A1", "x" * 64])
+def test_plain_names_are_accepted(quick_data, name):
+    scene = scene_from_dict(_set(quick_data, "name", name))
+    assert scene.name == name
+    assert (Path("out") / name).parent == Path("out") and len((Path("out") / name).parts) == 2
+
+
+def test_validate_never_deletes_outside_its_folder(tmp_path, quick_data, monkeypatch, capsys):
+    """Issue 9 item 2: a name set to the absolute path of an existing folder made
+    ``validate --rerender`` (no --out) run rmtree on <that folder>/renders."""
+    victim = tmp_path / "victim"
+    (victim / "renders").mkdir(parents=True)
+    (victim / "renders" / "precious.txt").write_text("keep me")
+    scene = _write(tmp_path, _set(quick_data, "name", str(victim)), "e.toml")
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    from spherecat.cli import main
+
+    assert main(["validate", str(scene), "--rerender", "--quiet"]) == 2
+    assert f"{scene}: name: must be a plain name" in capsys.readouterr().err
+    assert (victim / "renders" / "precious.txt").read_text() == "keep me"
+    assert list(work.iterdir()) == []
+
+
+# ------------------------------------------- sane ranges and memory (issue 9, item 9)
+
+
+def _scaled(side_x, side_y):
+    """Overrides that make quick.toml's camera side_x x side_y with its field of view."""
+    k = side_x / 640
+    return {"camera.width": side_x, "camera.height": side_y, "camera.fx": 1300.0 * k, "camera.fy": 1300.0 * k,
+            "camera.cx": (side_x - 1) / 2, "camera.cy": (side_y - 1) / 2}
+
+
+ABSURD = [
+    # the reproductions of issue 9 item 9: each failed deep inside numpy, Mitsuba or SciPy
+    ({"camera.width": 1_000_000_000}, "camera.width", "<= 16384"),
+    ({"camera.width": 1e9}, "camera.width", "expected an integer, got a float"),
+    ({"camera.width": 100_000, "camera.height": 100_000}, "camera.width", "<= 16384"),
+    ({"render.spp": 100_000_000}, "render.spp", "<= 65536"),
+    ({"render.spp": 160_000}, "render.spp", "<= 65536"),
+    ({"board.cols": 100_000, "board.rows": 100_000}, "board.cols", "<= 100"),
+    ({"camera.sensor.blur_sigma": 1e9}, "camera.sensor.blur_sigma", "<= 60"),
+    ({"camera.sensor.exposure": 1e300}, "camera.sensor.exposure", "<= 1000"),
+    ({"views.count": 10_000}, "views.count", "<= 1000"),
+    # the other ranges of the schema
+    ({"camera.height": 20_000}, "camera.height", "<= 16384"),
+    ({"camera.fx": 1e9}, "camera.fx", "<= 64000"),
+    ({"camera.fy": 1.0}, "camera.fy", ">= 6.4"),
+    ({"camera.cx": 1e300}, "camera.cx", "<= 1280"),
+    ({"camera.cy": -1000.0}, "camera.cy", ">= -480"),
+    ({"camera.skew": 2000.0}, "camera.skew", "<= 1300", "45 degrees"),
+    ({"camera.dist": [0.0, 0.0, 0.0, 0.0, 1e6]}, "camera.dist", "entry 4", "<= 1000"),
+    ({"camera.sensor.full_well": 1e12}, "camera.sensor.full_well", "<= 1e+07"),
+    ({"camera.sensor.read_noise": 30000.0}, "camera.sensor.read_noise", "<= 20000"),
+    ({"camera.sensor.gain": 1e-9}, "camera.sensor.gain", ">= 5e-05"),
+    ({"camera.sensor.gain": 300.0}, "camera.sensor.gain", "<= 255"),
+    ({"camera.sensor.black_level": 256.0}, "camera.sensor.black_level", "<= 255"),
+    ({"camera.sensor.bits": 2**40}, "camera.sensor.bits", "<= 16"),
+    ({"mirror.radius": 1e9}, "mirror.radius", "<= 10000"),
+    ({"mirror.center": [0.0, 0.0, 1e301]}, "mirror.center", "entry 2", "<= 100000"),
+    ({"mirror.center": [6e4, 6e4, 6e4]}, "mirror.center", "farther than"),
+    ({"board.rows": 101}, "board.rows", "<= 100"),
+    ({"board.square": 1e9}, "board.square", "<= 1000"),
+    ({"board.border": 1e6}, "board.border", "<= 10"),
+    ({"views.distance": [100.0, 1e9]}, "views.distance", "entry 1", "<= 100000"),
+    ({"render.margin_px": 10_000}, "render.margin_px", "<= 640"),
+    ({"seed": 2**64}, "seed", "<= 9223372036854775807"),
+    # one Mitsuba pass of the full frame beyond 2**31 samples
+    ({"render.spp": 8192}, "render.spp", "2**31"),
+    ({**_scaled(16384, 16384), "render.spp": 1}, "camera", "2**31"),
+]
+
+
+@pytest.mark.parametrize("case", ABSURD, ids=[",".join(c[0]) for c in ABSURD])
+def test_absurd_values_are_refused_at_load(tmp_path, quick_data, case):
+    overrides, field, *words = case
+    _expect(_write(tmp_path, apply_overrides(quick_data, overrides)), field, *words)
+
+
+def test_explicit_poses_are_limited_like_count(tmp_path, quick_data):
+    pose = {"rvec": [0.0, 0.0, 0.0], "tvec": [0.0, 0.0, 100.0]}
+    data = _set(quick_data, "views.pose", [pose] * 1001)
+    del data["views"]["count"]
+    _expect(_write(tmp_path, data), "views.pose", "1001", "more than 1000")
+
+
+def test_range_edges_are_accepted(quick_data):
+    """The upper bounds are inclusive; 6990 spp is the last full 640x480 pass within 2**31 samples."""
+    edges = {"camera.sensor.model": "ccd", "camera.sensor.exposure": 1000.0, "camera.sensor.blur_sigma": 60.0,
+             "camera.sensor.black_level": 255.0, "camera.sensor.gain": 255.0, "render.margin_px": 640,
+             "render.spp": 6990, "views.count": 1}
+    scene = scene_from_dict(apply_overrides(quick_data, edges))
+    assert (scene.sensor.exposure, scene.sensor.blur_sigma, scene.sensor.black_level) == (1000.0, 60.0, 255.0)
+    assert (scene.render.spp, scene.render.margin_px) == (6990, 640)
+    assert 640 * 480 * 6990 <= 2**31 < 640 * 480 * 6991
+    with pytest.raises(SceneError, match="render.spp: .*2[*][*]31"):
+        scene_from_dict(apply_overrides(quick_data, {**edges, "render.spp": 6991}))
+
+
+def test_memory_is_estimated_before_anything_is_allocated(tmp_path, quick_data, monkeypatch):
+    """A scene whose render needs more memory than the machine has is refused at load,
+    naming the field that makes it large (here a 1 GiB machine)."""
+    from spherecat.scene import scenefile
+
+    monkeypatch.setattr(scenefile, "machine_memory", lambda: 2**30)
+    scene_from_dict(apply_overrides(quick_data, {"views.count": 1}))  # 640x480: about 275 MiB
+    _expect(_write(tmp_path, apply_overrides(quick_data, _scaled(4096, 3072))), "camera", "images",
+            "more than this machine's 1 GiB")
+    board = {"board.cols": 100, "board.rows": 100, "board.border": 10.0, "board.square": 0.5}
+    _expect(_write(tmp_path, apply_overrides(quick_data, board)), "board", "texture", "more than this machine's 1 GiB")
+
+
+def test_machine_memory_is_the_physical_memory():
+    from spherecat.scene.scenefile import machine_memory
+
+    meminfo = Path("/proc/meminfo").read_text().splitlines()
+    total_kib = int(next(line for line in meminfo if line.startswith("MemTotal:")).split()[1])
+    assert machine_memory() == pytest.approx(total_kib * 1024, rel=0.01)
+
+
+def test_memory_estimate_bounds_the_texture_and_sensor_buffers():
+    """The estimate's parts bound what the renderer's own builders allocate (tracemalloc
+    sees numpy's buffers): the board texture, and the sensor model on a noisy, blurred frame."""
+    import tracemalloc
+
+    from spherecat.render import render, sensor
+    from spherecat.scene import scenefile
+    from spherecat.scene.board import Board
+
+    scene = load_scene(SCENES / "quick.toml", overrides={"views.count": 1})
+    for board in (Board(9, 6, 20.0), Board(30, 20, 10.0, 1.5), Board(8, 6, 12.0, 1.0 + 1 / 64), Board(2, 2, 5.0, 10.0)):
+        tracemalloc.start()
+        render.board_texture(board)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peak <= scenefile.memory_estimate(scene.camera, board)["texture"], board
+    radiance = np.random.default_rng(0).random((480, 640, 3), dtype=np.float32)
+    settings = SensorSettings(model="ccd", blur_sigma=1.5, read_noise=5.0)
+    tracemalloc.start()
+    sensor.apply_sensor(radiance, settings, np.random.default_rng(1))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak <= scenefile.PIXEL_BYTES * 640 * 480
+    assert scenefile.BACKGROUND_SPP == render.BACKGROUND_SPP
+
+
+def test_the_rig_is_derived_from_camera_and_mirror(quick_data):
+    """Issue 10 item 8: a Scene stores the camera and the mirror, and its rig is built
+    from them, so replacing one cannot leave a stale rig."""
+    import dataclasses
+
+    import spherecat as sc
+
+    scene = scene_from_dict(apply_overrides(quick_data, {"views.count": 1}))
+    camera = sc.Camera(scene.camera.K, dist=[0.01, 0, 0, 0, 0], size=(320, 240))
+    mirror = sc.SphericalMirror(center=[0.0, 0.0, 300.0], radius=40.0)
+    moved = dataclasses.replace(scene, camera=camera, mirror=mirror)
+    assert moved.rig == sc.Rig(camera, mirror) and moved.rig != scene.rig
+    assert scene.rig == sc.Rig(scene.camera, scene.mirror)
+    assert "rig" not in {f.name for f in dataclasses.fields(scene)}
+    with pytest.raises(TypeError):
+        dataclasses.replace(scene, rig=moved.rig)

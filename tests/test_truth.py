@@ -83,7 +83,7 @@ def test_hidden_and_out_of_image_corners(scene, tmp_path):
     the image keep their pixel but are not visible."""
     K = scene.camera.K - np.array([[0.0, 0.0, 120.0], [0.0, 0.0, 90.0], [0.0, 0.0, 0.0]])
     cam = sc.Camera(K, dist=scene.camera.dist, size=(400, 300))
-    small = dataclasses.replace(scene, camera=cam, rig=sc.Rig(cam, scene.mirror))
+    small = dataclasses.replace(scene, camera=cam)
     poses = list(scene.poses) + [Pose([0.0, 0.0, 0.0], [-80.0, -50.0, 600.0])]
     views = [truth.view_truth(small.rig, small.board, p, i) for i, p in enumerate(poses)]
     truth.write_truth(tmp_path, small, views, variant="scalar_rgb")

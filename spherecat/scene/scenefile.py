@@ -8,45 +8,75 @@ so they are regenerated on every load rather than cached).
 Every problem raises :class:`SceneError` (a ValueError) whose message reads
 ``"<file>: <dotted.field>: <what is wrong>"``: TOML syntax errors (with the line),
 missing required fields, wrong types (a bool is not a number, a float is not an
-integer), wrong lengths, unknown keys (with a did-you-mean suggestion), out-of-range
-values, a camera inside the mirror, explicit poses whose corners are not all visible,
-and views that cannot be generated.
+integer, a string is never read as a number: nothing is coerced), wrong lengths,
+unknown keys (with a did-you-mean suggestion), values outside their sane range, a
+camera inside the mirror, explicit poses whose corners are not all visible, views
+that cannot be generated, and scenes whose render would need more memory than the
+machine has (:func:`memory_estimate`). A UTF-8 byte-order mark at the start of the file
+is accepted and ignored: editors on Windows write one, and it carries no content.
 
-Schema (units: mm, pixels; defaults in parentheses; the rest is required)::
+Schema (units: mm, pixels; defaults in parentheses; the rest is required). The ranges
+are part of the schema; each says why it is where it is::
 
-    name = "paper"                   # str
-    seed = 7                         # int >= 0; every random choice derives from it
+    name = "paper"                   # str, a plain name: it becomes the folder out/<name>
+                                     #   when no --out is given, so it must not be a path
+                                     #   (letters, digits, _ - .; starts with a letter or
+                                     #   digit; no ".."; at most 64 characters)
+    seed = 7                         # int in [0, 2**63 - 1] (TOML's integer range);
+                                     #   every random choice derives from it
     [camera]
-    width, height                    # int >= 1, pixels
-    fx, fy                           # > 0, pixels
-    cx, cy                           # ((width - 1) / 2, (height - 1) / 2)
-    skew                             # (0.0), K[0, 1]
-    dist                             # ([0, 0, 0, 0, 0]) OpenCV k1 k2 p1 p2 k3
+    width, height                    # int in [1, 16384] pixels: 2**14, more than the
+                                     #   widest machine-vision sensor (14204 px, 151 MP)
+    fx, fy                           # pixels, in [0.01, 100] * max(width, height): a field
+                                     #   of view between 177.7 and 0.57 degrees
+    cx, cy                           # ((width - 1) / 2, (height - 1) / 2), within one image
+                                     #   size of the image: cx in [-width, 2 * width]
+    skew                             # (0.0), K[0, 1], |skew| <= fx (pixel axes at least
+                                     #   45 degrees apart)
+    dist                             # ([0, 0, 0, 0, 0]) OpenCV k1 k2 p1 p2 k3, each in
+                                     #   [-1000, 1000] (real lenses: |k| < 10, |p| < 0.1)
     [camera.sensor]                  # the camera model applied after rendering
     model                            # ("ccd") | "ideal": no noise, no blur, linear float
     bits                             # (8) | 16
-    exposure                         # (0.8) > 0: signal_e = radiance * exposure * full_well
-    full_well                        # (20000.0) > 0, electrons
+    exposure                         # (0.8) in (0, 1000]: signal_e = radiance * exposure *
+                                     #   full_well; white (0.9) saturates from about 1.1, and
+                                     #   at 1000 every radiance above 1e-3 (below the darkest
+                                     #   lit square) saturates
+    full_well                        # (20000.0) in [1, 1e7] electrons (real wells: 5e3-1e6)
     shot_noise                       # (true)
-    read_noise                       # (12.0) >= 0, electrons (Gaussian std)
-    gain                             # ((2**bits - 1) / full_well) > 0, DN per electron
-    black_level                      # (0.0) >= 0, DN
-    blur_sigma                       # (0.0) >= 0, px
+    read_noise                       # (12.0) in [0, full_well] electrons (Gaussian std)
+    gain                             # ((2**bits - 1) / full_well) DN per electron, in
+                                     #   [1 / full_well, 2**bits - 1]: a full well gives at
+                                     #   least 1 DN, one electron at most the whole range
+    black_level                      # (0.0) in [0, 2**bits - 1] DN
+    blur_sigma                       # (0.0) in [0, min(width, height) / 8] px: the blur's
+                                     #   4-sigma kernel reaches across half the image
     [mirror]
-    center                           # [x, y, z], camera frame; |center| > radius, z > 0
-    radius                           # > 0
+    center                           # [x, y, z], camera frame; |center| > radius, z > 0,
+                                     #   |center| <= 1e5 (100 m)
+    radius                           # in [0.1, 1e4] mm
     [board]
-    cols, rows                       # int >= 2, inner corners along board x and y
-    square                           # > 0
-    border                           # (1.0) >= 1, white quiet zone in squares
+    cols, rows                       # int in [2, 100], inner corners along board x and y
+                                     #   (the largest printed targets have about 30)
+    square                           # in [0.1, 1000] mm
+    border                           # (1.0) in [1, 10], white quiet zone in squares
     [views]
-    count                            # (15) int >= 1; must match the explicit poses if both
-    distance                         # ([150.0, 450.0]) board centre to its reflection point
+    count                            # (15) int in [1, 1000]; must match the explicit poses
+                                     #   if both (the paper uses 15; pose generation and
+                                     #   calibration grow with it)
+    distance                         # ([150.0, 450.0]) board centre to its reflection point,
+                                     #   0 < near <= far <= 1e5 mm
     max_tilt_deg                     # (45.0) in [0, 80]
-    [[views.pose]]                   # optional explicit poses: rvec, tvec (3 numbers each)
+    [[views.pose]]                   # optional explicit poses: rvec, tvec (3 numbers each),
+                                     #   at most 1000 (as count)
     [render]
-    spp                              # (256) int >= 1
-    margin_px                        # (16) int >= 0, crop margin around the board image
+    spp                              # (256) int in [1, 65536]: corner noise falls as
+                                     #   1/sqrt(spp), 0.003 px at 256 spp, 2e-4 px at 65536,
+                                     #   the render's own geometric precision (1.3e-4 px);
+                                     #   and width * height * max(spp, 16) <= 2**31, the
+                                     #   largest single Mitsuba pass (see MAX_PASS_SAMPLES)
+    margin_px                        # (16) int in [0, max(width, height)], crop margin
+                                     #   around the board image
     variant                          # ("auto") or a Mitsuba variant name
     mirror                           # ("aluminium") | "ideal"
     board_emitter                    # (false)
@@ -61,6 +91,7 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -70,7 +101,10 @@ from typing import Any
 
 import numpy as np
 
-import spherecat as sc
+from spherecat.model.camera import Camera
+from spherecat.model.mirror import SphericalMirror
+from spherecat.model.project import Status
+from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
 
@@ -131,20 +165,28 @@ class ViewSettings:
 @dataclass(frozen=True)
 class Scene:
     """A validated scene. ``path`` is None for scenes built from a dict; ``source``
-    names the origin in messages (the file path, or the ``source`` given)."""
+    names the origin in messages (the file path, or the ``source`` given).
+
+    The rig is derived from ``camera`` and ``mirror`` (:attr:`rig`), never stored, so
+    ``dataclasses.replace(scene, camera=...)`` cannot leave a stale rig behind.
+    """
 
     name: str
     seed: int
     path: Path | None
-    camera: Any
-    mirror: Any
+    camera: Camera
+    mirror: SphericalMirror
     board: Board
-    rig: Any
     poses: tuple[Pose, ...]
     render: RenderSettings = field(default_factory=RenderSettings)
     sensor: SensorSettings = field(default_factory=SensorSettings)
     views: ViewSettings = field(default_factory=ViewSettings)
     source: str = "<dict>"
+
+    @property
+    def rig(self) -> Rig:
+        """The camera looking at the mirror (built on each access; a Rig is two references)."""
+        return Rig(self.camera, self.mirror)
 
 
 _KEYS: dict[str, tuple[str, ...]] = {
@@ -162,6 +204,31 @@ _KEYS: dict[str, tuple[str, ...]] = {
 }
 
 _REQUIRED = object()
+#: A plain name (see :func:`name_problem`).
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: Ranges of the schema (module docstring): image side (px), corners per board side,
+#: views per scene, samples per pixel, and distances (mm).
+MAX_IMAGE_SIDE = 2**14
+MAX_CORNERS = 100
+MAX_VIEWS = 1000
+MAX_SPP = 2**16
+MAX_DISTANCE_MM = 1e5
+#: Memory of a render (measured with ``ru_maxrss`` on ``spherecat render`` of quick.toml
+#: scaled to 640x480, 1280x960 and 2560x1920, one view, ccd sensor with blur: 248, 335
+#: and 625 MiB, so about 250 MiB plus 86 bytes per image pixel). The Mitsuba pass does
+#: not grow with spp: a 640x480 llvm_ad_rgb pass peaked at 227 MiB for 2e7, 8e7 and 3e8
+#: samples (its kernel loops over the samples).
+RENDER_BASE_BYTES = 250 * 2**20
+PIXEL_BYTES = 86
+#: Board texture: 27-34 bytes per texel while it is built (tracemalloc), plus Mitsuba's
+#: float32 copy; at most 64 texels per square side.
+TEXEL_BYTES = 40
+MAX_TEXELS = 64
+#: Samples in one Mitsuba pass. Beyond, Mitsuba 3.9 splits the pass (it warned at 2.3e9
+#: samples, a 14350 px crop at 160000 spp) and the split render segfaulted.
+MAX_PASS_SAMPLES = 2**31
+#: spp of the full-frame background pass that every render makes (render.BACKGROUND_SPP).
+BACKGROUND_SPP = 16
 _VARIANT = re.compile(r"(scalar|llvm|cuda)(_ad)?_(mono|rgb|spectral)(_[a-z0-9]+)*")
 
 
@@ -214,12 +281,14 @@ class _Table:
     def table(self, key: str, schema: str) -> _Table:
         return _Table(self.source, self.name(key), self.raw(key, {}), schema)
 
-    def integer(self, key: str, default: Any = _REQUIRED, *, low: int | None = None) -> int:
+    def integer(self, key: str, default: Any = _REQUIRED, *, low: int, high: int, why: str = "") -> int:
+        """The integer ``key`` in [low, high]; ``why`` explains the range in messages."""
         value = self.raw(key, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, f"expected an integer, got {_describe(value)}")
-        if low is not None and value < low:
-            raise self.error(key, f"must be >= {low}, got {value}")
+        if not low <= value <= high:
+            bound = f">= {low}" if value < low else f"<= {high}"
+            raise self.error(key, f"must be {bound}{f' ({why})' if why else ''}, got {value}")
         return value
 
     def number(
@@ -230,28 +299,35 @@ class _Table:
         low: float | None = None,
         strict: bool = False,
         high: float | None = None,
+        why: str = "",
     ) -> float:
+        """The finite number ``key`` (an integer or a float, never a string or a bool)
+        in [low, high] ((low, high] when ``strict``); ``why`` explains the range."""
         value = self.raw(key, default)
-        return self._number(key, value, low=low, strict=strict, high=high)
+        return self._number(key, value, low=low, strict=strict, high=high, why=why)
 
-    def _number(self, key, value, *, low=None, strict=False, high=None, what="") -> float:
+    def _number(self, key, value, *, low=None, strict=False, high=None, what="", why="") -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"expected a number{what}, got {_describe(value)}")
         if not math.isfinite(value):
             raise self.error(key, f"must be finite{what}, got {value}")
+        reason = f" ({why})" if why else ""
         if low is not None and (value < low or (strict and value == low)):
-            raise self.error(key, f"must be {'>' if strict else '>='} {low:g}{what}, got {value:g}")
+            raise self.error(key, f"must be {'>' if strict else '>='} {low:g}{what}{reason}, got {value:g}")
         if high is not None and value > high:
-            raise self.error(key, f"must be <= {high:g}{what}, got {value:g}")
+            raise self.error(key, f"must be <= {high:g}{what}{reason}, got {value:g}")
         return float(value)
 
-    def vector(self, key: str, length: int, default: Any = _REQUIRED) -> tuple[float, ...]:
+    def vector(self, key: str, length: int, default: Any = _REQUIRED, *, bound: float = math.inf,
+               why: str = "") -> tuple[float, ...]:
+        """``length`` finite numbers, each in [-bound, bound]."""
         value = self.raw(key, default)
         if not isinstance(value, list):
             raise self.error(key, f"expected an array of {length} numbers, got {_describe(value)}")
         if len(value) != length:
             raise self.error(key, f"expected {length} numbers, got {len(value)}")
-        return tuple(self._number(key, v, what=f" (entry {i})") for i, v in enumerate(value))
+        return tuple(self._number(key, v, low=-bound, high=bound, what=f" (entry {i})", why=why)
+                     for i, v in enumerate(value))
 
     def boolean(self, key: str, default: Any = _REQUIRED) -> bool:
         value = self.raw(key, default)
@@ -313,11 +389,12 @@ def load_scene(path: str | Path, overrides: Mapping[str, Any] | None = None) -> 
 
     ``overrides`` maps dotted field names to values that replace the file's
     (see :func:`apply_overrides`). Raises SceneError naming the file and the field.
+    A leading UTF-8 byte-order mark is skipped (``utf-8-sig``).
     """
     path = Path(path)
     source = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(source, "(file)", f"cannot read: {exc}") from None
     try:
@@ -340,112 +417,134 @@ def scene_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scene:
     return _build(copy.deepcopy(dict(data)), source, None)
 
 
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be used as a folder name (None when it can).
+
+    A plain name matches :data:`PLAIN_NAME` and holds no ``..``: no separator, never
+    absolute, never ``.``/``..`` or a hidden file, so ``out/<name>`` stays in ``out``.
+    """
+    if PLAIN_NAME.fullmatch(name) and ".." not in name:
+        return None
+    return (f"must be a plain name (letters, digits, '_', '-' and '.', starting with a letter or digit,"
+            f" no '..', at most 64 characters; it names the output folder), got {name!r}")
+
+
 def _build(data: dict, source: str, path: Path | None) -> Scene:
     top = _Table(source, "", data, "")
     name = top.string("name")
-    if not name.strip():
-        raise top.error("name", "must not be empty")
-    seed = top.integer("seed", low=0)
-
+    problem = name_problem(name)
+    if problem:
+        raise top.error("name", problem)
+    seed = top.integer("seed", low=0, high=2**63 - 1, why="TOML's integer range")
     cam_t = top.table("camera", "camera")
-    width = cam_t.integer("width", low=1)
-    height = cam_t.integer("height", low=1)
-    fx = cam_t.number("fx", low=0.0, strict=True)
-    fy = cam_t.number("fy", low=0.0, strict=True)
-    cx = cam_t.number("cx", (width - 1) / 2)
-    cy = cam_t.number("cy", (height - 1) / 2)
-    skew = cam_t.number("skew", 0.0)
-    dist = cam_t.vector("dist", 5, [0.0] * 5)
-    sensor = _sensor(cam_t.table("sensor", "camera.sensor"))
-
-    mir_t = top.table("mirror", "mirror")
-    center = np.array(mir_t.vector("center", 3))
-    radius = mir_t.number("radius", low=0.0, strict=True)
-    if np.linalg.norm(center) <= radius:
-        raise mir_t.error(
-            "center",
-            f"the camera centre is inside the mirror: |center| = {np.linalg.norm(center):.6g} mm"
-            f" <= radius = {radius:g} mm",
-        )
-    if center[2] <= 0:
-        raise mir_t.error("center", f"the mirror must be in front of the camera (z > 0), got z = {center[2]:g}")
-
-    board_t = top.table("board", "board")
-    board = Board(
-        cols=board_t.integer("cols", low=2),
-        rows=board_t.integer("rows", low=2),
-        square=board_t.number("square", low=0.0, strict=True),
-        border=board_t.number("border", 1.0, low=1.0),
-    )
-
+    camera = _camera(cam_t)
+    sensor = _sensor(cam_t.table("sensor", "camera.sensor"), camera)
+    mirror = _mirror(top.table("mirror", "mirror"))
+    board = _board(top.table("board", "board"))
     views_t = top.table("views", "views")
-    count = views_t.integer("count", low=1) if "count" in views_t.data else None
-    distance = views_t.vector("distance", 2, [150.0, 450.0])
-    if distance[0] <= 0 or distance[1] < distance[0]:
-        raise views_t.error("distance", f"expected [near, far] with 0 < near <= far, got {list(distance)}")
-    max_tilt = views_t.number("max_tilt_deg", 45.0, low=0.0, high=80.0)
-    explicit = _explicit_poses(views_t, count)
+    render = _render(top.table("render", "render"), camera)
+    _check_memory(camera, board, render, top)
+    views, poses = _views(views_t, Rig(camera, mirror), board, seed)
+    return Scene(name=name, seed=seed, path=path, camera=camera, mirror=mirror, board=board, poses=poses,
+                 render=render, sensor=sensor, views=views, source=source)
 
-    render = _render(top.table("render", "render"))
 
+def _camera(t: _Table) -> Camera:
+    size = "2**14 px, wider than any machine-vision sensor"
+    width = t.integer("width", low=1, high=MAX_IMAGE_SIDE, why=size)
+    height = t.integer("height", low=1, high=MAX_IMAGE_SIDE, why=size)
+    side = max(width, height)
+    fov = f"a field of view between 177.7 and 0.57 degrees across max(width, height) = {side} px"
+    fx = t.number("fx", low=0.01 * side, high=100.0 * side, why=fov)
+    fy = t.number("fy", low=0.01 * side, high=100.0 * side, why=fov)
+    within = "within one image size of the image"
+    cx = t.number("cx", (width - 1) / 2, low=-width, high=2.0 * width, why=within)
+    cy = t.number("cy", (height - 1) / 2, low=-height, high=2.0 * height, why=within)
+    skew = t.number("skew", 0.0, low=-fx, high=fx, why="|skew| <= fx: pixel axes at least 45 degrees apart")
+    dist = t.vector("dist", 5, [0.0] * 5, bound=1000.0, why="real lenses have |k| < 10 and |p| < 0.1")
     try:
-        camera = sc.Camera(
-            np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), dist=np.array(dist), size=(width, height)
-        )
+        return Camera(np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), dist=np.array(dist),
+                      size=(width, height))
     except ValueError as exc:
-        raise cam_t.error(None, str(exc)) from None
+        raise t.error(None, str(exc)) from None
+
+
+def _mirror(t: _Table) -> SphericalMirror:
+    center = np.array(t.vector("center", 3, bound=MAX_DISTANCE_MM, why="100 m"))
+    radius = t.number("radius", low=0.1, high=1e4, why="from a bead to a 20 m dome, mm")
+    norm = float(np.linalg.norm(center))
+    if norm <= radius:
+        raise t.error("center", f"the camera centre is inside the mirror: |center| = {norm:.6g} mm"
+                                f" <= radius = {radius:g} mm")
+    if norm > MAX_DISTANCE_MM:
+        raise t.error("center", f"|center| = {norm:.6g} mm is farther than {MAX_DISTANCE_MM:g} mm (100 m)")
+    if center[2] <= 0:
+        raise t.error("center", f"the mirror must be in front of the camera (z > 0), got z = {center[2]:g}")
     try:
-        mirror = sc.SphericalMirror(center=center, radius=radius)
+        return SphericalMirror(center=center, radius=radius)
     except ValueError as exc:
-        raise mir_t.error(None, str(exc)) from None
-    rig = sc.Rig(camera, mirror)
+        raise t.error(None, str(exc)) from None
 
-    if explicit is not None:
-        _check_visible(rig, board, explicit, views_t)
-        poses = tuple(explicit)
-        views = ViewSettings(len(poses), distance, max_tilt, explicit=True)
-    else:
-        views = ViewSettings(15 if count is None else count, distance, max_tilt, explicit=False)
-        try:
-            poses = tuple(generate_poses(rig, board, views.count, seed, distance=distance, max_tilt_deg=max_tilt))
-        except PoseGenerationError as exc:
-            raise views_t.error(
-                None,
-                f"{exc}; try fewer views (views.count), another distance range (views.distance)"
-                " or another board size (board.square)",
-            ) from None
 
-    return Scene(
-        name=name, seed=seed, path=path, camera=camera, mirror=mirror, board=board, rig=rig,
-        poses=poses, render=render, sensor=sensor, views=views, source=source,
+def _board(t: _Table) -> Board:
+    corners = "the largest printed targets have about 30"
+    return Board(
+        cols=t.integer("cols", low=2, high=MAX_CORNERS, why=corners),
+        rows=t.integer("rows", low=2, high=MAX_CORNERS, why=corners),
+        square=t.number("square", low=0.1, high=1000.0, why="mm"),
+        border=t.number("border", 1.0, low=1.0, high=10.0, why="squares of white quiet zone"),
     )
 
 
-def _sensor(t: _Table) -> SensorSettings:
-    bits = t.integer("bits", 8)
+def _views(t: _Table, rig: Rig, board: Board, seed: int) -> tuple[ViewSettings, tuple[Pose, ...]]:
+    many = "pose generation, rendering and calibration grow with the number of views"
+    count = t.integer("count", low=1, high=MAX_VIEWS, why=many) if "count" in t.data else None
+    distance = t.vector("distance", 2, [150.0, 450.0], bound=MAX_DISTANCE_MM, why="100 m")
+    if distance[0] <= 0 or distance[1] < distance[0]:
+        raise t.error("distance", f"expected [near, far] with 0 < near <= far, got {list(distance)}")
+    max_tilt = t.number("max_tilt_deg", 45.0, low=0.0, high=80.0)
+    explicit = _explicit_poses(t, count)
+    if explicit is not None:
+        _check_visible(rig, board, explicit, t)
+        return ViewSettings(len(explicit), distance, max_tilt, explicit=True), tuple(explicit)
+    views = ViewSettings(15 if count is None else count, distance, max_tilt, explicit=False)
+    try:
+        return views, tuple(generate_poses(rig, board, views.count, seed, distance=distance, max_tilt_deg=max_tilt))
+    except PoseGenerationError as exc:
+        raise t.error(None, f"{exc}; try fewer views (views.count), another distance range (views.distance)"
+                            " or another board size (board.square)") from None
+
+
+def _sensor(t: _Table, camera: Camera) -> SensorSettings:
+    bits = t.integer("bits", 8, low=8, high=16)
     if bits not in (8, 16):
         raise t.error("bits", f"must be 8 or 16, got {bits}")
-    full_well = t.number("full_well", 20000.0, low=0.0, strict=True)
+    top = 2.0**bits - 1.0
+    full_well = t.number("full_well", 20000.0, low=1.0, high=1e7, why="electrons; real wells hold 5e3-1e6")
+    blur = min(camera.size) / 8
     return SensorSettings(
         model=t.string("model", "ccd", choices=("ccd", "ideal")),
         bits=bits,
-        exposure=t.number("exposure", 0.8, low=0.0, strict=True),
+        exposure=t.number("exposure", 0.8, low=0.0, strict=True, high=1000.0,
+                          why="at 1000 every radiance above 1e-3 saturates"),
         full_well=full_well,
         shot_noise=t.boolean("shot_noise", True),
-        read_noise=t.number("read_noise", 12.0, low=0.0),
-        gain=t.number("gain", (2.0**bits - 1.0) / full_well, low=0.0, strict=True),
-        black_level=t.number("black_level", 0.0, low=0.0),
-        blur_sigma=t.number("blur_sigma", 0.0, low=0.0),
+        read_noise=t.number("read_noise", 12.0, low=0.0, high=full_well, why="electrons, at most the full well"),
+        gain=t.number("gain", top / full_well, low=1.0 / full_well, high=top,
+                      why="DN per electron: a full well gives at least 1 DN, one electron at most 2**bits - 1"),
+        black_level=t.number("black_level", 0.0, low=0.0, high=top, why="DN, within the ADC range"),
+        blur_sigma=t.number("blur_sigma", 0.0, low=0.0, high=blur,
+                            why=f"px; min(width, height) / 8 = {blur:g}: the 4-sigma kernel spans half the image"),
     )
 
 
-def _render(t: _Table) -> RenderSettings:
+def _render(t: _Table, camera: Camera) -> RenderSettings:
     variant = t.string("variant", "auto")
     if variant != "auto" and not _VARIANT.fullmatch(variant):
         raise t.error("variant", f"expected \"auto\" or a Mitsuba variant such as \"llvm_ad_rgb\", got {variant!r}")
     return RenderSettings(
-        spp=t.integer("spp", 256, low=1),
-        margin_px=t.integer("margin_px", 16, low=0),
+        spp=t.integer("spp", 256, low=1, high=MAX_SPP, why="corner noise falls as 1/sqrt(spp): 2e-4 px at 65536"),
+        margin_px=t.integer("margin_px", 16, low=0, high=max(camera.size), why="px, max(width, height)"),
         variant=variant,
         mirror=t.string("mirror", "aluminium", choices=("aluminium", "ideal")),
         board_emitter=t.boolean("board_emitter", False),
@@ -458,6 +557,8 @@ def _explicit_poses(views_t: _Table, count: int | None) -> list[Pose] | None:
     entries = views_t.data["pose"]
     if not isinstance(entries, list) or not entries:
         raise views_t.error("pose", f"expected one or more [[views.pose]] tables, got {_describe(entries)}")
+    if len(entries) > MAX_VIEWS:
+        raise views_t.error("pose", f"{len(entries)} [[views.pose]] entries, more than {MAX_VIEWS} (as views.count)")
     poses = []
     for i, entry in enumerate(entries):
         t = _Table(views_t.source, f"{views_t.name('pose')}[{i}]", entry, "views.pose")
@@ -469,15 +570,55 @@ def _explicit_poses(views_t: _Table, count: int | None) -> list[Pose] | None:
     return poses
 
 
-def _check_visible(rig: Any, board: Board, poses: list[Pose], views_t: _Table) -> None:
+def _check_visible(rig: Rig, board: Board, poses: list[Pose], views_t: _Table) -> None:
     for i, pose in enumerate(poses):
         status = np.asarray(rig.project(pose.transform(board.points)).status)
-        hidden = np.flatnonzero(status != sc.Status.VISIBLE)
+        hidden = np.flatnonzero(status != Status.VISIBLE)
         if hidden.size:
-            reasons = ", ".join(f"{k} ({sc.Status(int(status[k])).name})" for k in hidden[:8])
+            reasons = ", ".join(f"{k} ({Status(int(status[k])).name})" for k in hidden[:8])
             more = f" and {hidden.size - 8} more" if hidden.size > 8 else ""
             raise SceneError(
                 views_t.source,
                 f"{views_t.name('pose')}[{i}]",
                 f"{hidden.size} of {board.n} corners are not visible: {reasons}{more}",
             )
+
+
+def memory_estimate(camera: Camera, board: Board) -> dict[str, int]:
+    """Upper bound on the peak memory of rendering a scene with this camera and board,
+    in bytes, by part.
+
+    ``images``: the frame buffers of one view (render, background, sensor model, PNG,
+    EXR, contact sheet), ``RENDER_BASE_BYTES + PIXEL_BYTES * width * height``;
+    ``texture``: the board's bitmap at its finest grid (64 texels per square, where a
+    border that is not a multiple of 1/64 square is rounded) times ``TEXEL_BYTES``.
+    The Mitsuba pass does not grow with spp (see ``RENDER_BASE_BYTES``).
+    """
+    texels = ((board.cols + 1 + 2 * board.border) * MAX_TEXELS) * ((board.rows + 1 + 2 * board.border) * MAX_TEXELS)
+    return {"images": RENDER_BASE_BYTES + PIXEL_BYTES * camera.width * camera.height,
+            "texture": int(TEXEL_BYTES * texels)}
+
+
+def machine_memory() -> int:
+    """Physical memory of this machine, bytes (``os.sysconf``)."""
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def _check_memory(camera: Camera, board: Board, render: RenderSettings, top: _Table) -> None:
+    """Refuse a scene whose render would run out of memory or past Mitsuba's pass size.
+
+    Samples per pass are bounded with the full frame (a board's crop is never larger).
+    """
+    width, height = camera.size
+    spp = max(render.spp, BACKGROUND_SPP)
+    if width * height * spp > MAX_PASS_SAMPLES:
+        field = "render.spp" if render.spp > BACKGROUND_SPP else "camera"
+        raise top.error(field, f"width x height x spp = {width} x {height} x {spp} = {width * height * spp:.3g}"
+                               f" samples in one Mitsuba pass, more than 2**31 = {MAX_PASS_SAMPLES:.3g}, where Mitsuba"
+                               " splits the pass (and crashed); lower render.spp or the image size")
+    need, have = memory_estimate(camera, board), machine_memory()
+    if sum(need.values()) > have:
+        field = "camera" if need["images"] >= need["texture"] else "board"
+        parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in need.items())
+        raise top.error(field, f"rendering needs about {sum(need.values()) / 2**30:.3g} GiB ({parts}),"
+                               f" more than this machine's {have / 2**30:.3g} GiB")
