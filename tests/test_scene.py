@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal import assert_refused
 
 from spherecat.scene.scenefile import (
     RenderSettings,
@@ -64,14 +65,7 @@ def _write(tmp_path, data, name="bad.toml"):
 
 
 def _expect(path, field, *words):
-    with pytest.raises(SceneError) as info:
-        load_scene(path)
-    message = str(info.value)
-    assert message.startswith(f"{path}: {field}: "), message
-    assert info.value.field == field
-    for word in words:
-        assert word in message, message
-    return message
+    return assert_refused(SceneError, load_scene, path, field, *words)
 
 
 @pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.stem)
@@ -152,6 +146,19 @@ def test_syntax_error_names_the_line(tmp_path):
     _expect(path, "line 4", "invalid TOML")
 
 
+def test_byte_order_mark_is_accepted(tmp_path):
+    """Issue 9 item 11: an editor's UTF-8 BOM made the file 'invalid TOML' at line 1.
+    It carries no content, so the scene loads as without it."""
+    text = (SCENES / "quick.toml").read_text(encoding="utf-8")
+    path = tmp_path / "quick.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    with_bom, plain = load_scene(path), load_scene(SCENES / "quick.toml")
+    assert with_bom.name == "quick" and with_bom.camera == plain.camera and with_bom.mirror == plain.mirror
+    assert [p.tvec.tolist() for p in with_bom.poses] == [p.tvec.tolist() for p in plain.poses]
+    path.write_bytes(b"\xef\xbb\xbf\xef\xbb\xbf" + text.encode("utf-8"))
+    _expect(path, "line 1", "invalid TOML")
+
+
 def test_unreadable_file(tmp_path):
     _expect(tmp_path / "missing.toml", "(file)", "cannot read")
 
@@ -183,6 +190,9 @@ BAD = [
     # wrong types
     ("set", "camera.fx", "3440", "camera.fx", "expected a number, got a string"),
     ("set", "camera.fx", True, "camera.fx", "got a boolean"),
+    ("set", "mirror.radius", "50", "mirror.radius", "expected a number, got a string ('50')"),
+    ("set", "mirror.radius", True, "mirror.radius", "expected a number, got a boolean (true)"),
+    ("set", "board.square", "20", "board.square", "expected a number, got a string"),
     ("set", "camera.width", 640.0, "camera.width", "expected an integer, got a float"),
     ("set", "board.cols", True, "board.cols", "expected an integer, got a boolean"),
     ("set", "render.spp", 16.5, "render.spp", "expected an integer"),

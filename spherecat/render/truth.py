@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,8 +40,12 @@ import numpy as np
 
 import spherecat as sc
 from spherecat.io import atomic
+from spherecat.model.camera import Camera
+from spherecat.model.mirror import SphericalMirror
+from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.scene.posegen import Pose
+from spherecat.scene.scenefile import name_problem
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"
@@ -94,15 +99,16 @@ class Truth:
 
     scene: str
     scene_file: str | None
-    camera: Any
-    mirror: Any
+    camera: Camera
+    mirror: SphericalMirror
     board: Board
     views: tuple[ViewTruth, ...]
     data: dict
 
     @property
-    def rig(self):
-        return sc.Rig(self.camera, self.mirror)
+    def rig(self) -> Rig:
+        """The camera looking at the mirror, as rendered."""
+        return Rig(self.camera, self.mirror)
 
 
 def view_truth(rig, board: Board, pose: Pose, index: int) -> ViewTruth:
@@ -157,63 +163,179 @@ def write_truth(out_dir: str | Path, scene, views: list[ViewTruth], *, variant: 
     return atomic.write_json(Path(out_dir) / TRUTH_FILE, truth_dict(scene, views, variant=variant))
 
 
-def _rows(value, width: int) -> np.ndarray:
-    """(N, width) float64 from a list of rows, null rows -> NaN."""
-    arr = np.array([[np.nan] * width if row is None else row for row in value], dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != width:
-        raise ValueError(f"expected rows of {width} numbers")
-    return arr
+class TruthError(ValueError):
+    """truth.json is unreadable or malformed; the message reads ``"<file>: <field>: <problem>"``."""
+
+    def __init__(self, source: str, field: str, problem: str):
+        self.source, self.field, self.problem = source, field, problem
+        super().__init__(f"{source}: {field}: {problem}")
 
 
-def _vector(value, n: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (n,):
-        raise ValueError(f"expected {n} numbers")
-    return arr
+def _describe(value: Any) -> str:
+    if value is None or isinstance(value, bool):
+        return json.dumps(value)
+    if isinstance(value, (int, float)):
+        return f"a number ({value!r})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    return "an array" if isinstance(value, list) else "an object" if isinstance(value, dict) else type(value).__name__
+
+
+_REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class _Field:
+    """One parsed JSON value and its dotted name; reads it strictly (nothing is coerced:
+    a string, a bool or a fraction is never taken for a number or an integer)."""
+
+    source: str
+    name: str
+    value: Any
+
+    def error(self, problem: str) -> TruthError:
+        return TruthError(self.source, self.name or "(top level)", problem)
+
+    def get(self, key: str, default: Any = _REQUIRED) -> _Field:
+        if not isinstance(self.value, dict):
+            raise self.error(f"expected an object, got {_describe(self.value)}")
+        child = _Field(self.source, f"{self.name}.{key}" if self.name else key, self.value.get(key, default))
+        if child.value is _REQUIRED:
+            raise child.error("missing required field")
+        return child
+
+    def items(self) -> list[_Field]:
+        if not isinstance(self.value, list):
+            raise self.error(f"expected an array, got {_describe(self.value)}")
+        return [_Field(self.source, f"{self.name}[{i}]", v) for i, v in enumerate(self.value)]
+
+    def integer(self) -> int:
+        if isinstance(self.value, bool) or not isinstance(self.value, int):
+            raise self.error(f"expected an integer, got {_describe(self.value)}")
+        return self.value
+
+    def number(self) -> float:
+        return float(self.floats(()))
+
+    def string(self) -> str:
+        if not isinstance(self.value, str):
+            raise self.error(f"expected a string, got {_describe(self.value)}")
+        return self.value
+
+    def floats(self, shape: tuple[int | None, ...], *, null_rows: bool = False) -> np.ndarray:
+        """float64 array of ``shape`` (None: any length) from nested arrays of finite
+        numbers; with ``null_rows``, a null row of a 2-D array reads as NaN."""
+        value = self.value
+        if null_rows and isinstance(value, list):
+            value = [[math.nan] * shape[-1] if row is None else row for row in value]
+        arr = np.array(value, dtype=object)
+        if arr.ndim != len(shape) or any(n is not None and n != m for n, m in zip(shape, arr.shape)):
+            want = "a number" if not shape else "x".join("N" if n is None else str(n) for n in shape) + " numbers"
+            got = _describe(self.value) if arr.ndim == 0 else f"shape {'x'.join(map(str, arr.shape))}"
+            raise self.error(f"expected {want}, got {got}")
+        bad = [x for x in arr.flat if isinstance(x, bool) or not isinstance(x, (int, float))]
+        if bad:
+            raise self.error(f"expected {'numbers' if shape else 'a number'}, got {_describe(bad[0])}")
+        try:
+            out = arr.astype(np.float64)
+        except OverflowError:
+            raise self.error("a number is too large for float64") from None
+        if not np.all(np.isfinite(out) | (np.isnan(out) if null_rows else False)):
+            raise self.error("expected finite numbers")
+        return out
+
+    def booleans(self, n: int) -> np.ndarray:
+        items = self.items()
+        if len(items) != n or not all(isinstance(f.value, bool) for f in items):
+            raise self.error(f"expected {n} booleans (true/false), got {_describe(self.value)} of {len(items)}")
+        return np.array([f.value for f in items], dtype=bool)
+
+    def file_in(self, folder: Path) -> str:
+        """A relative file name that resolves inside ``folder`` (symbolic links followed)."""
+        name = self.string()
+        parts = Path(name).parts
+        inside = (folder / name).resolve().is_relative_to(folder.resolve())
+        if not name or Path(name).is_absolute() or ".." in parts or "\\" in name or not inside:
+            raise self.error(f"must be a file name inside {folder}, got {name!r}")
+        return name
 
 
 def load_truth(path: str | Path) -> Truth:
     """Read truth.json (``path`` is the file or the folder holding it).
 
-    Raises ValueError naming the file and the field when it is unreadable or malformed.
+    Every field is checked: types (nothing coerced), shapes against the board, view ids
+    (plain names, no two alike) and image paths (inside the folder of truth.json). A
+    UTF-8 byte-order mark is skipped. Raises :class:`TruthError` (a ValueError) naming the
+    file and the field.
     """
     path = Path(path)
     if path.is_dir():
         path = path / TRUTH_FILE
     source = str(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{source}: cannot read ground truth: {exc}") from None
-    def parse(field, build):
-        try:
-            return build()
-        except KeyError as exc:
-            raise ValueError(f"{source}: {field}: missing field {exc.args[0]!r}") from None
-        except (TypeError, AttributeError, ValueError) as exc:
-            raise ValueError(f"{source}: {field}: malformed: {exc}") from None
+        data = json.loads(path.read_text(encoding="utf-8-sig"), parse_constant=_no_constant)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise TruthError(source, "(file)", f"cannot read ground truth: {exc}") from None
+    top = _Field(source, "", data)
+    camera, mirror, board = _camera(top.get("camera")), _mirror(top.get("mirror")), _board(top.get("board"))
+    views = tuple(_view(f, board, path.parent) for f in top.get("views").items())
+    _check_unique_ids(top.get("views"), views)
+    scene_file = top.get("scene_file", None)
+    return Truth(scene=top.get("scene", "").string(), scene_file=None if scene_file.value is None else scene_file.string(),
+                 camera=camera, mirror=mirror, board=board, views=views, data=data)
 
-    def camera_of(c):
-        return sc.Camera(np.asarray(c["K"], dtype=np.float64), dist=np.asarray(c["dist"], dtype=np.float64),
-                         size=(int(c["width"]), int(c["height"])))
 
-    def view_of(v):
-        return ViewTruth(
-            id=str(v["id"]), image=str(v["image"]),
-            rvec=_vector(v["rvec"], 3), tvec=_vector(v["tvec"], 3),
-            corners_cam=_rows(v["corners_cam"], 3), corners_px=_rows(v["corners_px"], 2),
-            visible=np.asarray(v["visible"], dtype=bool), render_time_s=v.get("render_time_s"),
-        )
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not JSON")
 
-    if not isinstance(data, dict):
-        raise ValueError(f"{source}: expected a JSON object")
-    camera = parse("camera", lambda: camera_of(data["camera"]))
-    mirror = parse("mirror", lambda: sc.SphericalMirror(center=np.asarray(data["mirror"]["center"], dtype=np.float64),
-                                                        radius=float(data["mirror"]["radius"])))
-    board = parse("board", lambda: Board(cols=int(data["board"]["cols"]), rows=int(data["board"]["rows"]),
-                                         square=float(data["board"]["square"]),
-                                         border=float(data["board"].get("border", 1.0))))
-    raw_views = parse("views", lambda: list(data["views"]))
-    views = [parse(f"views[{i}]", lambda v=v: view_of(v)) for i, v in enumerate(raw_views)]
-    return Truth(scene=str(data.get("scene", "")), scene_file=data.get("scene_file"), camera=camera,
-                 mirror=mirror, board=board, views=tuple(views), data=data)
+
+def _model(f: _Field, build):
+    """``build()``, with a model class's own ValueError (a bad value) named by field ``f``."""
+    try:
+        return build()
+    except TruthError:
+        raise
+    except ValueError as exc:
+        raise f.error(str(exc)) from None
+
+
+def _camera(f: _Field) -> Camera:
+    return _model(f, lambda: Camera(f.get("K").floats((3, 3)), dist=f.get("dist").floats((None,)),
+                                    size=(f.get("width").integer(), f.get("height").integer())))
+
+
+def _mirror(f: _Field) -> SphericalMirror:
+    return _model(f, lambda: SphericalMirror(center=f.get("center").floats((3,)), radius=f.get("radius").number()))
+
+
+def _board(f: _Field) -> Board:
+    return _model(f, lambda: Board(cols=f.get("cols").integer(), rows=f.get("rows").integer(),
+                                   square=f.get("square").number(), border=f.get("border", 1.0).number()))
+
+
+def _view(f: _Field, board: Board, folder: Path) -> ViewTruth:
+    view_id = f.get("id").string()
+    problem = name_problem(view_id)
+    if problem:
+        raise f.get("id").error(problem.replace("the output folder", "the view's files"))
+    if f.get("exr", None).value is not None:
+        f.get("exr").file_in(folder)
+    seconds = f.get("render_time_s", None)
+    return ViewTruth(
+        id=view_id, image=f.get("image").file_in(folder),
+        rvec=f.get("rvec").floats((3,)), tvec=f.get("tvec").floats((3,)),
+        corners_cam=f.get("corners_cam").floats((board.n, 3)),
+        corners_px=f.get("corners_px").floats((board.n, 2), null_rows=True),
+        visible=f.get("visible").booleans(board.n),
+        render_time_s=None if seconds.value is None else seconds.number(),
+    )
+
+
+def _check_unique_ids(f: _Field, views: tuple[ViewTruth, ...]) -> None:
+    where: dict[str, list[int]] = {}
+    for i, v in enumerate(views):
+        where.setdefault(v.id, []).append(i)
+    twice = {k: idx for k, idx in where.items() if len(idx) > 1}
+    if twice:
+        listed = "; ".join(f"{k!r} at " + ", ".join(f"views[{i}]" for i in idx) for k, idx in twice.items())
+        raise f.error(f"view ids must be unique: {listed}")
