@@ -159,6 +159,16 @@ def test_byte_order_mark_is_accepted(tmp_path):
     _expect(path, "line 1", "invalid TOML")
 
 
+def test_other_toml_files_accept_a_byte_order_mark(tmp_path):
+    """Suites, thresholds and validate's scene name go through verify's read_toml."""
+    from spherecat.verify.thresholds import read_toml
+
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + (SCENES / "quick.toml").read_bytes())
+    with open(SCENES / "quick.toml", "rb") as f:
+        assert read_toml(path, "scene") == tomllib.load(f)
+
+
 def test_unreadable_file(tmp_path):
     _expect(tmp_path / "missing.toml", "(file)", "cannot read")
 

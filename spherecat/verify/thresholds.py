@@ -166,8 +166,7 @@ def read_toml(path: Path, what: str) -> dict:
     """The TOML file ``path`` as a dict; ValueError naming the ``what`` file when it is
     missing or not valid TOML."""
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
+        return tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))  # skips an editor's UTF-8 BOM
     except FileNotFoundError:
         raise ValueError(f"{what} file {path}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
