@@ -65,7 +65,10 @@ def test_the_writers_file_loads(tmp_path, written):
     assert loaded.board.cols == written["board"]["cols"] and loaded.rig.camera == loaded.camera
 
 
-@pytest.mark.parametrize("image", ["../outside.png", "/etc/passwd", "sub/../../outside.png", "..", "", "a\\..\\b.png"])
+ESCAPES = ["../outside.png", "/etc/passwd", "sub/../../outside.png", "..", "", ".", "sub/..", "a\\..\\b.png"]
+
+
+@pytest.mark.parametrize("image", ESCAPES)
 def test_image_paths_must_stay_inside_the_folder(tmp_path, written, image):
     """Issue 9 item 2: an image path like ../outside.png or /etc/passwd was followed."""
     _refused(_save(tmp_path / "set", _edit(written, "views[1].image", image)), "views[1].image", "inside")

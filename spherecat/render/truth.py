@@ -253,9 +253,9 @@ class _Field:
     def file_in(self, folder: Path) -> str:
         """A relative file name that resolves inside ``folder`` (symbolic links followed)."""
         name = self.string()
-        parts = Path(name).parts
-        inside = (folder / name).resolve().is_relative_to(folder.resolve())
-        if not name or Path(name).is_absolute() or ".." in parts or "\\" in name or not inside:
+        target, root = (folder / name).resolve(), folder.resolve()
+        inside = target.is_relative_to(root) and target != root
+        if Path(name).is_absolute() or ".." in Path(name).parts or "\\" in name or not inside:
             raise self.error(f"must be a file name inside {folder}, got {name!r}")
         return name
 
@@ -281,7 +281,8 @@ def load_truth(path: str | Path) -> Truth:
     views = tuple(_view(f, board, path.parent) for f in top.get("views").items())
     _check_unique_ids(top.get("views"), views)
     scene_file = top.get("scene_file", None)
-    return Truth(scene=top.get("scene", "").string(), scene_file=None if scene_file.value is None else scene_file.string(),
+    return Truth(scene=top.get("scene", "").string(),
+                 scene_file=None if scene_file.value is None else scene_file.string(),
                  camera=camera, mirror=mirror, board=board, views=views, data=data)
 
 
