@@ -28,7 +28,7 @@ import pytest
 from scipy import optimize
 from scipy.spatial.transform import Rotation
 
-from spherecat.io import atomic
+from spherecat.io import atomic, images
 from spherecat.render import llvm, render, truth
 from spherecat.scene.scenefile import load_scene, scene_from_dict
 from spherecat.scene.posegen import Pose
@@ -326,7 +326,7 @@ def test_render_scene_outputs_truth_and_resume(variant, tmp_path):
 
     png = cv2.imread(str(out / "view_000.png"), cv2.IMREAD_UNCHANGED)
     assert png.dtype == np.uint8 and png.shape == (240, 320)
-    exr = atomic.read_exr(out / "view_000.exr")
+    exr = images.read_exr(out / "view_000.exr")
     assert exr.shape == (240, 320, 3) and exr.dtype == np.float32
     assert 0.02 < exr.mean() < 1.0 and np.isfinite(exr).all()
 
@@ -477,7 +477,7 @@ def test_scalar_fallback_renders(monkeypatch, tmp_path):
     try:
         result = render.render_scene(scene, tmp_path, progress=False)
         assert result.variant == "scalar_rgb"
-        exr = atomic.read_exr(tmp_path / "view_000.exr")[:, :, 1]
+        exr = images.read_exr(tmp_path / "view_000.exr")[:, :, 1]
         x0, y0, w, h = render.board_footprint(scene.rig, scene.board, scene.poses[0], 0)
         inside = np.zeros(exr.shape, bool)
         inside[y0:y0 + h, x0:x0 + w] = True

@@ -18,7 +18,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat.io import atomic
+from spherecat.io import atomic, images
 from spherecat.render import truth
 from spherecat.scene.scenefile import scene_from_dict
 from spherecat.scene.posegen import Pose
@@ -122,13 +122,13 @@ def test_load_truth_errors_name_file_and_field(tmp_path):
 
 def test_atomic_writers(tmp_path):
     grey = np.arange(12, dtype=np.uint16).reshape(3, 4) * 5000
-    atomic.write_png(tmp_path / "g.png", grey)
+    images.write_png(tmp_path / "g.png", grey)
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / "g.png"), cv2.IMREAD_UNCHANGED), grey)
     rgb = np.random.default_rng(0).random((5, 6, 3)).astype(np.float32)
-    atomic.write_exr(tmp_path / "c.exr", rgb)
-    np.testing.assert_array_equal(atomic.read_exr(tmp_path / "c.exr"), rgb)
-    atomic.write_exr(tmp_path / "y.exr", rgb[:, :, 0])
-    np.testing.assert_array_equal(atomic.read_exr(tmp_path / "y.exr"), rgb[:, :, 0])
+    images.write_exr(tmp_path / "c.exr", rgb)
+    np.testing.assert_array_equal(images.read_exr(tmp_path / "c.exr"), rgb)
+    images.write_exr(tmp_path / "y.exr", rgb[:, :, 0])
+    np.testing.assert_array_equal(images.read_exr(tmp_path / "y.exr"), rgb[:, :, 0])
     atomic.write_json(tmp_path / "n.json", {"a": np.array([1.5, np.nan, np.inf]), "b": np.int32(4),
                                             "c": np.array([True, False])})
     assert _strict((tmp_path / "n.json").read_text()) == {"a": [1.5, None, None], "b": 4, "c": [True, False]}
@@ -137,5 +137,5 @@ def test_atomic_writers(tmp_path):
     os.umask(umask)
     assert mode == 0o666 & ~umask
     with pytest.raises(ValueError, match="uint8 or uint16"):
-        atomic.write_png(tmp_path / "f.png", np.zeros((2, 2), np.float32))
+        images.write_png(tmp_path / "f.png", np.zeros((2, 2), np.float32))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.exr", "g.png", "n.json", "y.exr"]

@@ -75,6 +75,7 @@ from tqdm import tqdm
 
 import spherecat
 from spherecat.io import atomic
+from spherecat.io.images import write_exr, write_png
 from spherecat.render import llvm, truth
 from spherecat.render.sensor import apply_sensor, view_rng
 
@@ -587,8 +588,8 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
         dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
-        atomic.write_exr(out_dir / truth.exr_name(i), image)
-        atomic.write_png(out_dir / truth.image_name(i), dn)
+        write_exr(out_dir / truth.exr_name(i), image)
+        write_png(out_dir / truth.image_name(i), dn)
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
             "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
@@ -601,7 +602,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     bar.close()
 
     images = [cv2.imread(str(out_dir / truth.image_name(v.index)), cv2.IMREAD_UNCHANGED) for v in done]
-    sheet_path = atomic.write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
+    sheet_path = write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
     view_truths = [dataclasses.replace(truth.view_truth(scene.rig, scene.board, scene.poses[v.index], v.index),
                                        render_time_s=v.time_s) for v in done]
     truth_path = truth.write_truth(out_dir, scene, view_truths, variant=variant)
