@@ -1,13 +1,20 @@
 """The ``spherecat`` command line.
 
 Each sub-command lives in the module named after its job. A module takes part by
-defining ``add_arguments(parser)`` and ``run(args) -> int``. Only the module of the
-command being run is imported, so that ``spherecat detect`` never pays for Mitsuba.
+defining ``add_arguments(parser)`` and ``run(args) -> int``, the latter wrapped in
+:func:`command` so that every command answers bad input the same way. Only the module
+of the command being run is imported, so that ``spherecat detect`` never pays for
+Mitsuba.
+
+Exit codes: 0 success, 1 the work ran and failed (a fit, a threshold), 2 bad input
+(one line ``spherecat CMD: problem`` on stderr, nothing written), 130 interrupted by
+Ctrl-C (one line; every file is written atomically, so none is left half-written).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import sys
 
@@ -20,23 +27,60 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("spherecat.verify.sweep", "run the chain over parameter values on a Dask cluster"),
 }
 
+#: Exit status of a run stopped by Ctrl-C: 128 + SIGINT, as shells report it.
+INTERRUPTED = 130
+
+
+def command(name: str):
+    """Decorator for the ``run(args)`` of command ``name``: bad input becomes one line
+    ``spherecat NAME: message`` on stderr and exit status 2, never a traceback.
+
+    Bad input is a ValueError: the loaders' ``file: field: problem`` (SceneError
+    included), a bad argument, or an output that :mod:`spherecat.io.outputs` refuses.
+    """
+    def wrap(run):
+        @functools.wraps(run)
+        def guarded(args: argparse.Namespace) -> int:
+            try:
+                return run(args)
+            except ValueError as exc:
+                print(f"spherecat {name}: {exc}", file=sys.stderr)
+                return 2
+        return guarded
+    return wrap
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(
-        prog="spherecat",
-        description="Render-and-verify testbed for a pinhole camera looking at a spherical mirror.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     chosen = argv[0] if argv and argv[0] in COMMANDS else None
-    for name, (module_name, help_text) in COMMANDS.items():
-        cmd = sub.add_parser(name, help=help_text, description=help_text)
-        if name == chosen:
-            module = importlib.import_module(module_name)
-            module.add_arguments(cmd)
-            cmd.set_defaults(_run=module.run)
-    args = parser.parse_args(argv)
-    return int(args._run(args) or 0)
+    try:
+        parser = argparse.ArgumentParser(
+            prog="spherecat",
+            description="Render-and-verify testbed for a pinhole camera looking at a spherical mirror.",
+        )
+        sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+        for name, (module_name, help_text) in COMMANDS.items():
+            cmd = sub.add_parser(name, help=help_text, description=help_text)
+            if name == chosen:
+                module = importlib.import_module(module_name)
+                module.add_arguments(cmd)
+                cmd.set_defaults(_run=module.run)
+        args = parser.parse_args(argv)
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"spherecat{' ' + chosen if chosen else ''}: interrupted", file=sys.stderr)
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

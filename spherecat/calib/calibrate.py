@@ -64,7 +64,6 @@ board, and the nominal mirror, used only as the start before perturbation);
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +74,7 @@ from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
 import spherecat as sc
+from spherecat.cli import command, non_negative_int
 from spherecat.io import atomic
 from spherecat.model.camera import INTRINSICS
 from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
@@ -812,22 +812,20 @@ def add_arguments(parser) -> None:
     parser.add_argument("--init-radius", type=float, metavar="R", default=None,
                         help="initial mirror radius, mm (default: the nominal one, perturbed)")
     parser.add_argument("--out", metavar="FILE", default=None, help=f"output file (default: DIR/{CALIB_FILE})")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbed nominal start (default 0)")
+    parser.add_argument("--seed", type=non_negative_int, default=0,
+                        help="seed of the perturbed nominal start, an integer >= 0 (default 0)")
     parser.add_argument("--refine-intrinsics", action="store_true",
                         help="also refine " + ", ".join(DEFAULT_REFINED_INTRINSICS))
     parser.add_argument("--scene", metavar="SCENE", default=None,
                         help="scene file for the camera and board when DIR has no truth.json")
 
 
+@command("calibrate")
 def run(args) -> int:
     """``spherecat calibrate DIR``: write calib.json; 0 when converged, 1 for a failed fit,
     2 for unusable input."""
-    try:
-        result = calibrate_dataset(args.dir, init_center=args.init_center, init_radius=args.init_radius,
-                                   seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene)
-    except ValueError as exc:
-        print(f"spherecat calibrate: {exc}", file=sys.stderr)
-        return 2
+    result = calibrate_dataset(args.dir, init_center=args.init_center, init_radius=args.init_radius,
+                               seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene)
     out = write_calibration(result, Path(args.dir) / CALIB_FILE if args.out is None else args.out)
     print(f"calibrate: {result.status}: {result.message}")
     if result.mirror is not None:

@@ -88,6 +88,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from spherecat.cli import command
 from spherecat.io import atomic
 from spherecat.scene.board import Board
 from spherecat.calib.resection import estimate_pose
@@ -917,13 +918,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+@command("detect")
 def run(args) -> int:
     """``spherecat detect DIR``: write DIR/detections.json; 0 when done, 2 for unusable input."""
-    try:
-        result = detect_dataset(args.dir, scene=args.scene, progress=not args.quiet)
-    except ValueError as exc:
-        print(f"spherecat detect: {exc}", file=sys.stderr)
-        return 2
+    result = detect_dataset(args.dir, scene=args.scene, progress=not args.quiet)
     corners = sum(v.n_found for v in result.views)
     print(f"{result.n_found}/{len(result.views)} boards found, {corners} corners; wrote {result.path}")
     for v in result.views:

@@ -74,6 +74,7 @@ import numpy as np
 from tqdm import tqdm
 
 import spherecat
+from spherecat.cli import command
 from spherecat.io import atomic
 from spherecat.io.images import write_exr, write_png
 from spherecat.render import llvm, truth
@@ -627,30 +628,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar or per-view lines")
 
 
+@command("render")
 def run(args: argparse.Namespace) -> int:
     """``spherecat render``: 0 on success, 2 for a bad scene or argument (nothing rendered)."""
-    from spherecat.scene.scenefile import SceneError, load_scene
+    from spherecat.scene.scenefile import load_scene
 
     overrides = {}
     if args.spp is not None:
         overrides["render.spp"] = args.spp
     if args.variant is not None:
         overrides["render.variant"] = args.variant
-    try:
-        scene = load_scene(args.scene, overrides=overrides)
-        if args.views is not None:
-            bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
-            if bad:
-                raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
-    except (SceneError, ValueError) as exc:
-        print(f"spherecat render: {exc}", file=sys.stderr)
-        return 2
+    scene = load_scene(args.scene, overrides=overrides)
+    if args.views is not None:
+        bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
+        if bad:
+            raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
     try:
         use_variant(scene.render.variant)
     except ImportError as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"spherecat render: {args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}",
-              file=sys.stderr)
-        return 2
+        raise ValueError(f"{args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}") from None
     render_scene(scene, args.out, progress=not args.quiet, views=args.views)
     return 0

@@ -45,6 +45,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from spherecat.cli import command
 from spherecat.verify.thresholds import read_toml
 
 #: Error metrics tabulated and plotted against each swept parameter.
@@ -271,27 +272,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
+@command("sweep")
 def run(args: argparse.Namespace) -> int:
     """``spherecat sweep``: 0 when every job finished, 1 when some failed, 2 for bad input."""
-    try:
-        path = Path(args.file)
-        data = read_toml(path, "sweep")
-        if "sweep" in data:
-            scene, parameters, mode = load_sweep_file(path)
-        else:
-            scene, parameters, mode = path, {}, "grid"
-        for text in args.sets:
-            key, values = parse_set(text)
-            parameters[key] = values
-        mode = args.mode or mode
-        if args.workers < 1:
-            raise ValueError(f"--workers: must be >= 1, got {args.workers}")
-        out = Path(args.out or Path("out") / f"sweep-{path.stem}")
-        results = sweep(scene, parameters, out, mode=mode, scheduler=args.scheduler, workers=args.workers,
-                        calibrator=args.calibrator, progress=not args.quiet)
-    except ValueError as exc:
-        print(f"spherecat sweep: {exc}", file=sys.stderr)
-        return 2
+    path = Path(args.file)
+    data = read_toml(path, "sweep")
+    if "sweep" in data:
+        scene, parameters, mode = load_sweep_file(path)
+    else:
+        scene, parameters, mode = path, {}, "grid"
+    for text in args.sets:
+        key, values = parse_set(text)
+        parameters[key] = values
+    mode = args.mode or mode
+    if args.workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
+    out = Path(args.out or Path("out") / f"sweep-{path.stem}")
+    results = sweep(scene, parameters, out, mode=mode, scheduler=args.scheduler, workers=args.workers,
+                    calibrator=args.calibrator, progress=not args.quiet)
     failed = [r for r in results if "error" in r]
     print(f"sweep: {len(results) - len(failed)} of {len(results)} jobs finished -> {out / 'sweep.html'}")
     return 1 if failed else 0

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spherecat.cli import command
 from spherecat.verify import modelcheck
 from spherecat.verify.suite import Options, Suite, load_suite
 from spherecat.verify.thresholds import check_limits, checks_table, format_value, load_thresholds, merge_limits, read_toml
@@ -671,35 +672,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
+@command("validate")
 def run(args: argparse.Namespace) -> int:
     """``spherecat validate``: 0 when every check passes, 1 when any fails (a table of
     the failures on stderr), 2 for bad input."""
     from spherecat.verify.regression import table as regression_table
     from spherecat.scene.scenefile import parse_override
 
-    try:
-        if args.suite and (args.scene or args.overrides):
-            raise ValueError("--suite: give either a suite or a SCENE (with --set), not both")
-        if args.suite:
-            suite = load_suite(args.suite)
-            if args.thresholds:
-                suite = replace(suite, thresholds=load_thresholds(args.thresholds))
-            out = Path(args.out or Path("out") / f"suite-{suite.name}")
-            results = run_suite(suite, out, projector=args.projector, calibrator=args.calibrator,
-                                baseline=args.baseline, rerender=args.rerender, progress=not args.quiet)
-        else:
-            scene = Path(args.scene) if args.scene else default_scene()
-            overrides = dict(parse_override(o) for o in args.overrides)
-            th = load_thresholds(args.thresholds)
-            name = _scene_name(scene)
-            out = Path(args.out or Path("out") / name)
-            results = [validate_scene(scene, out, overrides=overrides, limits=th.for_scene(name),
-                                      tolerances=th.tolerances, projector=args.projector,
-                                      calibrator=args.calibrator, baseline=args.baseline, rerender=args.rerender,
-                                      progress=not args.quiet)]
-    except ValueError as exc:
-        print(f"spherecat validate: {exc}", file=sys.stderr)
-        return 2
+    if args.suite and (args.scene or args.overrides):
+        raise ValueError("--suite: give either a suite or a SCENE (with --set), not both")
+    if args.suite:
+        suite = load_suite(args.suite)
+        if args.thresholds:
+            suite = replace(suite, thresholds=load_thresholds(args.thresholds))
+        out = Path(args.out or Path("out") / f"suite-{suite.name}")
+        results = run_suite(suite, out, projector=args.projector, calibrator=args.calibrator,
+                            baseline=args.baseline, rerender=args.rerender, progress=not args.quiet)
+    else:
+        scene = Path(args.scene) if args.scene else default_scene()
+        overrides = dict(parse_override(o) for o in args.overrides)
+        th = load_thresholds(args.thresholds)
+        name = _scene_name(scene)
+        out = Path(args.out or Path("out") / name)
+        results = [validate_scene(scene, out, overrides=overrides, limits=th.for_scene(name),
+                                  tolerances=th.tolerances, projector=args.projector,
+                                  calibrator=args.calibrator, baseline=args.baseline, rerender=args.rerender,
+                                  progress=not args.quiet)]
     for r in results:
         m = r.doc["metrics"]
         print(f"{r.name}: {'PASS' if r.passed else 'FAIL'}  radius err {format_value(m.get('calib.radius.err_mm'))} mm, "
