@@ -1,12 +1,18 @@
-"""The command line's boundary: one line and exit status 2 for bad input, 130 for Ctrl-C.
+"""The command line's boundary: outputs checked before any work, inputs never
+overwritten, one line and exit status 2 for bad input, 130 for Ctrl-C.
 
 Every case goes through ``spherecat.cli.main`` (or the ``spherecat`` command in a
 subprocess) as a user types it. The data set is the quick scene's true corners as
-detections (tests/test_calibrate.py's ``write_dataset``); nothing here renders.
+detections (tests/test_calibrate.py's ``write_dataset``); nothing here renders. A
+refused command must leave the folder tree exactly as it was: no file written,
+replaced or created, which the tests check by comparing file contents.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -35,6 +41,83 @@ def data(quick, tmp_path):
     write_dataset(folder, quick, 0.0, [True] * len(quick.poses))
     (folder / "view_000.png").write_bytes(b"an input image")
     return folder
+
+
+def tree(root: Path) -> dict[str, bytes | None]:
+    """Every path below ``root`` -> its bytes (None for a folder)."""
+    return {str(p.relative_to(root)): None if p.is_dir() else p.read_bytes() for p in sorted(root.rglob("*"))}
+
+
+def refused(capsys, argv: list[str], command: str, path) -> str:
+    """Run ``spherecat argv``; it must exit 2 with one line ``spherecat COMMAND: PATH: ...``."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"spherecat {command}: {path}: "), err
+    return err
+
+
+def test_unwritable_outputs_are_refused_before_any_work(data, tmp_path, capsys):
+    file = tmp_path / "file"
+    file.write_text("not a folder")
+    (tmp_path / "det").mkdir()
+    shutil.copy(data / "truth.json", tmp_path / "det" / "truth.json")
+    (tmp_path / "det" / "detections.json").mkdir()
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "renders").write_text("not a folder")
+    before = tree(tmp_path)
+    cases = [
+        (["render", str(QUICK), "--out", str(file)], file, "not a folder"),
+        (["render", str(QUICK), "--out", str(file / "sub")], file / "sub", "is a file"),
+        (["validate", str(QUICK), "--out", str(file)], file, "not a folder"),
+        (["validate", "--suite", "quick", "--out", str(file / "s")], file / "s", "is a file"),
+        (["validate", str(QUICK), "--out", str(tmp_path / "run")], tmp_path / "run" / "renders", "not a folder"),
+        (["sweep", str(QUICK), "--set", "render.spp=4,8", "--out", str(file)], file, "not a folder"),
+        (["calibrate", str(data), "--out", str(tmp_path)], tmp_path, "is a folder"),
+        (["calibrate", str(data), "--out", str(tmp_path / "nodir" / "c.json")], tmp_path / "nodir" / "c.json",
+         "does not exist"),
+        (["detect", str(tmp_path / "det"), "--quiet"], tmp_path / "det" / "detections.json", "is a folder"),
+    ]
+    for argv, path, problem in cases:
+        assert problem in refused(capsys, argv, argv[0], path)
+    assert tree(tmp_path) == before
+
+
+def test_outputs_never_replace_inputs(data, tmp_path, capsys):
+    (tmp_path / "truth_link.json").symlink_to(data / "truth.json")
+    os.link(data / "detections.json", tmp_path / "det_hard.json")
+    scene_dir = tmp_path / "scene_out"
+    scene_dir.mkdir()
+    shutil.copy(QUICK, scene_dir / "truth.json")  # a scene file where render writes truth.json
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.json").write_text('{"metrics": {}}')
+    before = tree(tmp_path)
+    for out in (data / "truth.json", data / "detections.json", data / "view_000.png", tmp_path / "truth_link.json",
+                tmp_path / "det_hard.json"):
+        assert "is an input" in refused(capsys, ["calibrate", str(data), "--out", str(out)], "calibrate", out)
+    assert "is an input" in refused(capsys, ["render", str(scene_dir / "truth.json"), "--out", str(scene_dir)],
+                                    "render", scene_dir / "truth.json")
+    assert "is an input" in refused(capsys, ["validate", str(QUICK), "--out", str(run_dir), "--baseline",
+                                             str(run_dir)], "validate", run_dir / "metrics.json")
+    assert tree(tmp_path) == before
+
+
+def test_empty_output_paths_are_refused(data, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    before = tree(tmp_path)
+    for argv in (["render", str(QUICK), "--out", ""], ["validate", str(QUICK), "--out", ""],
+                 ["validate", "--suite", "quick", "--out", ""], ["sweep", str(QUICK), "--out", ""],
+                 ["calibrate", str(data), "--out", ""]):
+        assert "empty path" in refused(capsys, argv, argv[0], "--out")
+    assert "empty path" in refused(capsys, ["detect", ""], "detect", "DIR")
+    assert tree(tmp_path) == before
+
+
+def test_calibrate_writes_where_the_checks_allow(data, tmp_path, capsys):
+    out = tmp_path / "c.json"
+    assert main(["calibrate", str(data), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "converged" and len(doc["views"]) == 4
 
 
 def test_bad_seed_names_the_option(data, capsys):
@@ -79,3 +162,47 @@ def test_ctrl_c_prints_one_line_and_exits_130(data):
     assert proc.returncode == 130
     assert proc.stderr.strip().splitlines() == ["spherecat calibrate: interrupted"]
     assert not (data / "calib.json").exists()
+
+
+def _without_root_override() -> list[str]:
+    """The command prefix that makes folder permissions bind: root's CAP_DAC_OVERRIDE
+    ignores them, so as root the command runs without it (util-linux's setpriv)."""
+    return ["setpriv", "--inh-caps=-dac_override", "--bounding-set=-dac_override"] if os.geteuid() == 0 else []
+
+
+def test_read_only_folders_are_refused_before_any_work(quick, tmp_path):
+    """detect and calibrate raised PermissionError, and render failed only after rendering."""
+    data = tmp_path / "data"
+    data.mkdir()
+    write_dataset(data, quick, 0.0, [True] * len(quick.poses))
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    before = tree(tmp_path)
+    cases = [(["render", str(QUICK), "--out", str(locked / "r")],
+              f"{locked / 'r'}: cannot be created: {locked} is not writable"),
+             (["render", str(QUICK), "--out", str(locked)], f"{locked}: folder is not writable"),
+             (["validate", str(QUICK), "--out", str(locked)], f"{locked}: folder is not writable"),
+             (["detect", str(data), "--quiet"], f"{data}: folder is not writable"),
+             (["calibrate", str(data)], f"{data / 'calib.json'}: the folder {data} is not writable")]
+    script = textwrap.dedent("""
+        import contextlib, io, json, sys
+        from spherecat.cli import main
+        answers = []
+        for argv in json.loads(sys.argv[1]):
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                answers.append([main(argv), err.getvalue().strip().splitlines()])
+        print(json.dumps(answers))
+    """)
+    for folder in (data, locked):
+        folder.chmod(0o555)
+    try:
+        proc = subprocess.run([*_without_root_override(), sys.executable, "-c", script,
+                               json.dumps([argv for argv, _ in cases])], capture_output=True, text=True, timeout=300)
+    finally:
+        for folder in (data, locked):
+            folder.chmod(0o755)
+    assert proc.returncode == 0, proc.stderr
+    answers = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert answers == [[2, [f"spherecat {argv[0]}: {message}"]] for argv, message in cases]
+    assert tree(tmp_path) == before

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from spherecat.io import images
+from spherecat.io import images, outputs
 
 
 def test_png_colour_round_trip_keeps_rgb_order_and_depth(tmp_path):
@@ -39,3 +39,15 @@ def test_unreadable_png_is_a_value_error_naming_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         images.write_png(tmp_path / "two.png", np.zeros((2, 2, 2), np.uint8))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.png", "good.png", "short.png"]
+
+
+def test_output_checks_create_nothing_and_accept_what_can_be_written(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "metrics.json").write_text("{}")
+    assert outputs.output_dir(tmp_path / "a" / "b", files=["x.json"]) == tmp_path / "a" / "b"
+    assert outputs.output_dir(tmp_path / "run", files=["metrics.json"], dirs=["renders"]) == tmp_path / "run"
+    assert outputs.output_file(tmp_path / "run" / "metrics.json", inputs=[tmp_path / "a.json"])
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == ["run", "run/metrics.json"]
+    (tmp_path / "m").mkdir()
+    with pytest.raises(outputs.OutputError, match=r"/m: is a folder where this command writes a file"):
+        outputs.output_dir(tmp_path, files=["m"])

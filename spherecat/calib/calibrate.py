@@ -76,6 +76,7 @@ from threadpoolctl import threadpool_limits
 import spherecat as sc
 from spherecat.cli import command, non_negative_int
 from spherecat.io import atomic
+from spherecat.io.outputs import output_file
 from spherecat.model.camera import INTRINSICS
 from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
 from spherecat.scene.posegen import Pose
@@ -820,13 +821,27 @@ def add_arguments(parser) -> None:
                         help="scene file for the camera and board when DIR has no truth.json")
 
 
+def _checked_output(args) -> Path:
+    """``--out`` (default DIR/calib.json), checked before the fit: writable, and none of
+    the data set's files (truth.json, detections.json, the images, the scene file)."""
+    from spherecat.calib.detect import DETECTIONS_FILE, IMAGE_SUFFIXES
+    from spherecat.render.truth import TRUTH_FILE
+
+    directory = Path(args.dir)
+    suffixes = (*IMAGE_SUFFIXES, ".exr")
+    images = [p for p in directory.iterdir() if p.suffix.lower() in suffixes] if directory.is_dir() else []
+    return output_file(directory / CALIB_FILE if args.out is None else args.out,
+                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, *images])
+
+
 @command("calibrate")
 def run(args) -> int:
     """``spherecat calibrate DIR``: write calib.json; 0 when converged, 1 for a failed fit,
-    2 for unusable input."""
+    2 for unusable input or output."""
+    out = _checked_output(args)
     result = calibrate_dataset(args.dir, init_center=args.init_center, init_radius=args.init_radius,
                                seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene)
-    out = write_calibration(result, Path(args.dir) / CALIB_FILE if args.out is None else args.out)
+    write_calibration(result, out)
     print(f"calibrate: {result.status}: {result.message}")
     if result.mirror is not None:
         c, sc_ = result.mirror.center, result.std.center

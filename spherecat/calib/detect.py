@@ -90,6 +90,7 @@ from scipy import ndimage
 
 from spherecat.cli import command
 from spherecat.io import atomic
+from spherecat.io.outputs import output_dir
 from spherecat.scene.board import Board
 from spherecat.calib.resection import estimate_pose
 from spherecat.calib.saddle import SaddleStatus, refine_saddle
@@ -920,7 +921,9 @@ def add_arguments(parser) -> None:
 
 @command("detect")
 def run(args) -> int:
-    """``spherecat detect DIR``: write DIR/detections.json; 0 when done, 2 for unusable input."""
+    """``spherecat detect DIR``: write DIR/detections.json; 0 when done, 2 for unusable
+    input or an unwritable DIR/detections.json."""
+    output_dir(args.dir, files=[DETECTIONS_FILE], what="DIR")
     result = detect_dataset(args.dir, scene=args.scene, progress=not args.quiet)
     corners = sum(v.n_found for v in result.views)
     print(f"{result.n_found}/{len(result.views)} boards found, {corners} corners; wrote {result.path}")

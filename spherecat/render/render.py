@@ -77,6 +77,7 @@ import spherecat
 from spherecat.cli import command
 from spherecat.io import atomic
 from spherecat.io.images import write_exr, write_png
+from spherecat.io.outputs import output_dir
 from spherecat.render import llvm, truth
 from spherecat.render.sensor import apply_sensor, view_rng
 
@@ -630,7 +631,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @command("render")
 def run(args: argparse.Namespace) -> int:
-    """``spherecat render``: 0 on success, 2 for a bad scene or argument (nothing rendered)."""
+    """``spherecat render``: 0 on success, 2 for a bad scene, argument or output folder
+    (nothing rendered)."""
     from spherecat.scene.scenefile import load_scene
 
     overrides = {}
@@ -643,6 +645,9 @@ def run(args: argparse.Namespace) -> int:
         bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
         if bad:
             raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
+    names = (truth.image_name, truth.exr_name, truth.record_name)
+    per_view = [name(i) for i in range(len(scene.poses)) for name in names]
+    output_dir(args.out, files=[truth.TRUTH_FILE, truth.CONTACT_SHEET, *per_view], inputs=[args.scene])
     try:
         use_variant(scene.render.variant)
     except ImportError as exc:

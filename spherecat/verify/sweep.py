@@ -46,6 +46,7 @@ import tomllib
 from pathlib import Path
 
 from spherecat.cli import command
+from spherecat.io.outputs import output_dir
 from spherecat.verify.thresholds import read_toml
 
 #: Error metrics tabulated and plotted against each swept parameter.
@@ -274,7 +275,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @command("sweep")
 def run(args: argparse.Namespace) -> int:
-    """``spherecat sweep``: 0 when every job finished, 1 when some failed, 2 for bad input."""
+    """``spherecat sweep``: 0 when every job finished, 1 when some failed, 2 for bad input
+    or an unwritable ``--out``."""
     path = Path(args.file)
     data = read_toml(path, "sweep")
     if "sweep" in data:
@@ -287,7 +289,8 @@ def run(args: argparse.Namespace) -> int:
     mode = args.mode or mode
     if args.workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {args.workers}")
-    out = Path(args.out or Path("out") / f"sweep-{path.stem}")
+    out = output_dir(Path("out") / f"sweep-{path.stem}" if args.out is None else args.out,
+                     files=("sweep.md", "sweep.html", "sweep.json"), dirs=("jobs", "figures"), inputs=[path, scene])
     results = sweep(scene, parameters, out, mode=mode, scheduler=args.scheduler, workers=args.workers,
                     calibrator=args.calibrator, progress=not args.quiet)
     failed = [r for r in results if "error" in r]

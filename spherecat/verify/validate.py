@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from spherecat.cli import command
+from spherecat.io.outputs import output_dir
 from spherecat.verify import modelcheck
 from spherecat.verify.suite import Options, Suite, load_suite
 from spherecat.verify.thresholds import check_limits, checks_table, format_value, load_thresholds, merge_limits, read_toml
@@ -672,10 +673,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
+#: What one validation run writes into its folder: files, and folders.
+RUN_FILES = ("calib.json", "metrics.json", "report.md", "report.html")
+RUN_DIRS = ("renders", "figures")
+
+
+def _check_outputs(out, inputs, runs=None, baseline=None) -> Path:
+    """The run's folder ``out`` (or, for a suite, ``out`` and each of its ``runs``' folders),
+    checked before any work by :func:`spherecat.io.outputs.output_dir`: writable, and
+    sparing ``inputs`` and the ``baseline`` (a metrics.json or, for a suite, a folder of runs)."""
+    if runs is None:
+        spared = [*inputs, baseline, baseline and Path(baseline) / "metrics.json"]
+        return output_dir(out, files=RUN_FILES, dirs=RUN_DIRS, inputs=spared)
+    out = output_dir(out, files=("suite.json", "suite.md"), dirs=runs, inputs=inputs)
+    for name in runs:
+        _check_outputs(out / name, inputs, baseline=baseline and Path(baseline) / name)
+    return out
+
+
 @command("validate")
 def run(args: argparse.Namespace) -> int:
     """``spherecat validate``: 0 when every check passes, 1 when any fails (a table of
-    the failures on stderr), 2 for bad input."""
+    the failures on stderr), 2 for bad input or an unwritable ``--out``."""
     from spherecat.verify.regression import table as regression_table
     from spherecat.scene.scenefile import parse_override
 
@@ -685,7 +704,8 @@ def run(args: argparse.Namespace) -> int:
         suite = load_suite(args.suite)
         if args.thresholds:
             suite = replace(suite, thresholds=load_thresholds(args.thresholds))
-        out = Path(args.out or Path("out") / f"suite-{suite.name}")
+        out = _check_outputs(Path("out") / f"suite-{suite.name}" if args.out is None else args.out,
+                             [suite.path, args.thresholds], [r.name for r in suite.runs], args.baseline)
         results = run_suite(suite, out, projector=args.projector, calibrator=args.calibrator,
                             baseline=args.baseline, rerender=args.rerender, progress=not args.quiet)
     else:
@@ -693,7 +713,8 @@ def run(args: argparse.Namespace) -> int:
         overrides = dict(parse_override(o) for o in args.overrides)
         th = load_thresholds(args.thresholds)
         name = _scene_name(scene)
-        out = Path(args.out or Path("out") / name)
+        out = _check_outputs(Path("out") / name if args.out is None else args.out,
+                             [scene, args.thresholds], baseline=args.baseline)
         results = [validate_scene(scene, out, overrides=overrides, limits=th.for_scene(name),
                                   tolerances=th.tolerances, projector=args.projector,
                                   calibrator=args.calibrator, baseline=args.baseline, rerender=args.rerender,
