@@ -53,7 +53,8 @@ def _same_file(a: Path, b: Path) -> bool:
 def _spare_inputs(target: Path, inputs: Iterable[str | os.PathLike | None]) -> None:
     for source in inputs:
         if source is not None and str(source) and _same_file(target, Path(source)):
-            raise OutputError(f"{target}: is an input of this command ({source}); it must not be overwritten: "
+            alias = "" if Path(source) == target else f" ({source})"
+            raise OutputError(f"{target}: is an input of this command{alias}; it must not be overwritten: "
                               "choose another output")
 
 
