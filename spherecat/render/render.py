@@ -74,7 +74,10 @@ import numpy as np
 from tqdm import tqdm
 
 import spherecat
+from spherecat.cli import command
 from spherecat.io import atomic
+from spherecat.io.images import write_exr, write_png
+from spherecat.io.outputs import output_dir
 from spherecat.render import llvm, truth
 from spherecat.render.sensor import apply_sensor, view_rng
 
@@ -587,8 +590,8 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
         dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
-        atomic.write_exr(out_dir / truth.exr_name(i), image)
-        atomic.write_png(out_dir / truth.image_name(i), dn)
+        write_exr(out_dir / truth.exr_name(i), image)
+        write_png(out_dir / truth.image_name(i), dn)
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
             "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
@@ -601,7 +604,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     bar.close()
 
     images = [cv2.imread(str(out_dir / truth.image_name(v.index)), cv2.IMREAD_UNCHANGED) for v in done]
-    sheet_path = atomic.write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
+    sheet_path = write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
     view_truths = [dataclasses.replace(truth.view_truth(scene.rig, scene.board, scene.poses[v.index], v.index),
                                        render_time_s=v.time_s) for v in done]
     truth_path = truth.write_truth(out_dir, scene, view_truths, variant=variant)
@@ -626,30 +629,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar or per-view lines")
 
 
+@command("render")
 def run(args: argparse.Namespace) -> int:
-    """``spherecat render``: 0 on success, 2 for a bad scene or argument (nothing rendered)."""
-    from spherecat.scene.scenefile import SceneError, load_scene
+    """``spherecat render``: 0 on success, 2 for a bad scene, argument or output folder
+    (nothing rendered)."""
+    from spherecat.scene.scenefile import load_scene
 
     overrides = {}
     if args.spp is not None:
         overrides["render.spp"] = args.spp
     if args.variant is not None:
         overrides["render.variant"] = args.variant
-    try:
-        scene = load_scene(args.scene, overrides=overrides)
-        if args.views is not None:
-            bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
-            if bad:
-                raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
-    except (SceneError, ValueError) as exc:
-        print(f"spherecat render: {exc}", file=sys.stderr)
-        return 2
+    scene = load_scene(args.scene, overrides=overrides)
+    if args.views is not None:
+        bad = [i for i in args.views if not 0 <= i < len(scene.poses)]
+        if bad:
+            raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
+    names = (truth.image_name, truth.exr_name, truth.record_name)
+    per_view = [name(i) for i in range(len(scene.poses)) for name in names]
+    output_dir(args.out, files=[truth.TRUTH_FILE, truth.CONTACT_SHEET, *per_view], inputs=[args.scene])
     try:
         use_variant(scene.render.variant)
     except ImportError as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"spherecat render: {args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}",
-              file=sys.stderr)
-        return 2
+        raise ValueError(f"{args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}") from None
     render_scene(scene, args.out, progress=not args.quiet, views=args.views)
     return 0
