@@ -9,9 +9,8 @@ import pytest
 
 import spherecat as sc
 from spherecat.verify import hooks
-from spherecat.verify.suite import Options
 from spherecat.verify.thresholds import check_limits, load_thresholds
-from spherecat.verify.validate import model_checks
+from spherecat.verify.validate import Options, model_checks
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "paper_literal.py"
@@ -24,8 +23,13 @@ def shifted(rig, points):
     p = rig.project(points)
     return p.pixels + np.array([1.0, 0.0]), p.valid
 
+CALLS = []
+
+
 def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0):
-    return ("called", dataset_dir, init_center, init_radius, seed)
+    CALLS.append((dataset_dir, init_center, init_radius, seed))
+    return {"mirror": None, "poses": [], "std": {"center": [0, 0, 0], "radius": 0.0}, "covariance": [[0.0]],
+            "success": False, "status": "diverged", "message": "a stub"}
 
 NOT_CALLABLE = 3
 '''
@@ -70,7 +74,11 @@ def test_entry_point_module_and_file_resolve_to_the_same_function(plugin, rig):
         np.testing.assert_array_equal(px, expected)
     assert "shift-one" in hooks.available(hooks.PROJECTORS)
     cal = hooks.calibrator("mine")
-    assert cal("DIR", seed=5) == ("called", "DIR", None, None, 5)
+    out = cal("DIR", seed=5)
+    import myhooks
+
+    assert myhooks.CALLS[-1] == ("DIR", None, None, 5)
+    assert isinstance(out, hooks.CalibrationOutput) and out.status == "diverged" and out.mirror is None
 
 
 def test_default_hooks_are_spherecat_own(rig):
@@ -109,6 +117,51 @@ def test_projector_results_are_normalised_and_checked(rig):
     assert np.isnan(px[~valid]).all() and np.isfinite(px[valid]).all()
     with pytest.raises(ValueError, match="projector 'bad'.*expected"):
         hooks.Projector("bad", lambda rig, points: (np.zeros((3, 2)), np.ones(3, bool)))(rig, pts)
+    with pytest.raises(hooks.HookError, match="projector 'none': returned NoneType"):
+        hooks.Projector("none", lambda rig, points: None)(rig, pts)
+    with pytest.raises(hooks.HookError, match="numeric arrays"):
+        hooks.Projector("text", lambda rig, points: ("a", "b"))(rig, pts)
+
+
+def test_hook_signatures_are_checked_when_resolved():
+    with pytest.raises(hooks.HookError, match=r"projector 'math:sqrt': cannot be called as project\(rig, points\)"):
+        hooks.projector("math:sqrt")
+    with pytest.raises(hooks.HookError, match="calibrator 'builtins:print': cannot be called as calibrate"):
+        hooks.calibrator("builtins:print")
+    with pytest.raises(hooks.HookError, match="calibrator 'builtins:len'"):
+        hooks.calibrator("builtins:len")
+
+
+GOOD = {"mirror": sc.SphericalMirror((0.0, 0.0, 300.0), 50.0), "poses": [("v0", {"rvec": [0, 0, 0.1], "tvec": [0, 0, 9]})],
+        "std": {"center": [0.1, 0.1, 0.2], "radius": 0.05}, "covariance": np.eye(10), "success": True,
+        "status": "converged", "message": "ok"}
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"covariance": None}, "has no covariance"),
+    ({"mirror": (0, 0, 300, 50)}, "result.mirror: expected a spherecat.SphericalMirror"),
+    ({"poses": [("v0", {"rvec": [0, 0], "tvec": [0, 0, 9]})]}, "result.poses['v0']: expected rvec (3,)"),
+    ({"poses": [("v0", {"rvec": [0, 0, 0], "tvec": [0, 0, 9]})] * 2}, "view 'v0' given twice"),
+    ({"std": {"center": [0.1, 0.1], "radius": 0.05}}, "result.std.center: expected shape (3,)"),
+    ({"std": {"center": [0.1, 0.1, 0.1], "radius": "small"}}, "result.std.radius: expected a number"),
+    ({"covariance": np.eye(3)}, "n >= 4"),
+    ({"success": "yes"}, "result.success: expected bool"),
+])
+def test_calibrator_results_are_checked_against_the_contract(change, words):
+    result = {k: v for k, v in {**GOOD, **change}.items() if v is not None}
+    with pytest.raises(hooks.HookError) as info:
+        hooks.check_calibration(result, "mine")
+    assert str(info.value).startswith("calibrator 'mine': result") and words in str(info.value)
+
+
+def test_a_documented_result_as_attributes_or_mapping_gives_one_output():
+    from types import SimpleNamespace
+
+    a = hooks.check_calibration(GOOD, "m")
+    b = hooks.check_calibration(SimpleNamespace(**{**GOOD, "std": SimpleNamespace(**GOOD["std"])}), "a")
+    assert a.covariance.shape == (4, 4) and a.n_views == 1 and b.n_views == 1
+    np.testing.assert_array_equal(a.poses["v0"].tvec, b.poses["v0"].tvec)
+    assert a.std_radius == b.std_radius == 0.05 and np.isnan(a.rms_px)
 
 
 def test_paper_literal_agrees_on_visible_points(rig):

@@ -1,6 +1,6 @@
 """Plug-ins: run the validation suite on your own projection or calibration function.
 
-Two kinds of hook, each found by name:
+Two kinds of hook, each found by name and checked where it meets spherecat:
 
 - a **projector** replaces the forward projection (3D point -> pixel) that the suite
   checks and re-projects with::
@@ -13,10 +13,12 @@ Two kinds of hook, each found by name:
 - a **calibrator** replaces the mirror calibration::
 
       def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0) -> result
-      # result: like spherecat.calib.calibrate.CalibrationResult: at least ``mirror``
-      # (SphericalMirror), ``poses`` (one Pose or None per view, in truth.json order),
-      # ``std`` ({"center": (3,), "radius": float}), ``residuals_px`` (M, 2),
-      # ``rms_px``, ``mean_px``, ``max_px``, ``success``, ``status``, ``message``.
+      # result: anything with the fields of CalibratorResult (attributes or mapping
+      # keys); spherecat.calib.calibrate.CalibrationResult is one.
+
+A hook whose signature cannot take these arguments is refused when it is resolved; a
+result of the wrong shape or type is refused where it comes back (:class:`HookError`,
+a ValueError: ``spherecat validate`` exits 2 with its message).
 
 A name is resolved, in this order, as:
 
@@ -30,7 +32,7 @@ A name is resolved, in this order, as:
 
 3. ``"module:function"`` (an importable module), or ``"path/to/file.py:function"``.
 
-Names that match nothing raise ValueError listing what is available.
+Names that match nothing raise HookError listing what is available.
 """
 
 from __future__ import annotations
@@ -38,21 +40,91 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import inspect
+import math
 import sys
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
+import spherecat
+from spherecat.model.mirror import SphericalMirror
+
 PROJECTORS = "spherecat.projectors"
 CALIBRATORS = "spherecat.calibrators"
+PROJECTOR_CALL = "project(rig, points)"
+CALIBRATOR_CALL = "calibrate(dataset_dir, init_center=None, init_radius=None, seed=0)"
+
+
+class HookError(ValueError):
+    """A hook that cannot be used: unknown, not callable, the wrong signature, or a
+    result that is not what the contract says. The message names the hook."""
+
+
+class CalibratorResult(Protocol):
+    """What a calibrator hook returns: the fields the comparison with the truth reads.
+
+    Required:
+
+    - ``mirror``: :class:`spherecat.SphericalMirror`, or None when the fit failed;
+    - ``poses``: ``[(view id, pose)]`` of the views calibrated, where a pose has (or
+      maps) ``rvec`` (3,) Rodrigues, rad, and ``tvec`` (3,) mm, board -> camera;
+    - ``std``: the mirror's standard deviations, ``center`` (3,) mm and ``radius`` mm
+      (attributes or a mapping);
+    - ``covariance``: (n, n), n >= 4, the mirror parameters (cx, cy, cz, r) first;
+    - ``success`` (bool), ``status`` (str), ``message`` (str).
+
+    Optional (NaN, 0 or empty when absent): ``rms_px``, ``sigma_px``, ``time_s``,
+    ``nfev``, ``n_points``, ``n_views``, ``correlation_radius_center_distance``,
+    ``pose_std`` ``[(view id, (6,) std of rvec and tvec)]``, ``skipped``
+    ``[(view id, reason)]``, ``rig`` (the calibrated :class:`spherecat.Rig`, when the
+    calibrator refined intrinsics too).
+    """
+
+    mirror: SphericalMirror | None
+    poses: Sequence
+    std: Any
+    covariance: Any
+    success: bool
+    status: str
+    message: str
+
+
+@dataclass(frozen=True)
+class CalibrationOutput:
+    """A calibrator's result after the contract check: what validate compares with
+    the truth. ``poses``: ``{view id: spherecat.Pose}``; ``std_center`` (3,) and
+    ``std_radius``, mm; ``covariance`` (4, 4) of (cx, cy, cz, r); ``pose_std``:
+    ``{view id: (6,)}``; ``result``: the object the calibrator returned."""
+
+    mirror: SphericalMirror | None
+    poses: dict
+    std_center: np.ndarray
+    std_radius: float
+    covariance: np.ndarray
+    success: bool
+    status: str
+    message: str
+    rms_px: float = math.nan
+    sigma_px: float = math.nan
+    time_s: float = math.nan
+    nfev: int = 0
+    n_points: int = 0
+    n_views: int = 0
+    correlation_radius_center_distance: float = math.nan
+    pose_std: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
+    rig: Any = None
+    result: Any = None
 
 
 @dataclass(frozen=True)
 class Projector:
     """A named forward projection. Calling it returns ``(pixels (..., 2), valid (...))``,
-    with pixels NaN wherever ``valid`` is False."""
+    with pixels NaN wherever ``valid`` is False; HookError when the result is not that."""
 
     name: str
     function: Callable
@@ -60,31 +132,136 @@ class Projector:
     def __call__(self, rig, points):
         points = np.asarray(points, dtype=float)
         result = self.function(rig, points)
-        if isinstance(result, tuple):
-            pixels, valid = result[0], result[1]
-        else:
-            pixels, valid = result.pixels, result.valid
-        pixels = np.array(pixels, dtype=float)
-        valid = np.asarray(valid, dtype=bool) & np.all(np.isfinite(pixels), axis=-1)
+        pixels, valid = _projector_arrays(result, self.name)
         if pixels.shape != points.shape[:-1] + (2,) or valid.shape != points.shape[:-1]:
-            raise ValueError(
+            raise HookError(
                 f"projector {self.name!r}: returned pixels {pixels.shape} and valid {valid.shape} "
                 f"for points {points.shape}; expected {points.shape[:-1] + (2,)} and {points.shape[:-1]}"
             )
+        valid = valid & np.all(np.isfinite(pixels), axis=-1)
         pixels[~valid] = np.nan
         return pixels, valid
+
+
+def _projector_arrays(result, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels float, valid bool) of a projector's result; HookError naming ``name``."""
+    if isinstance(result, tuple) and len(result) == 2:
+        pixels, valid = result
+    elif hasattr(result, "pixels") and hasattr(result, "valid"):
+        pixels, valid = result.pixels, result.valid
+    else:
+        raise HookError(f"projector {name!r}: returned {type(result).__name__}; expected a tuple "
+                        "(pixels, valid) or an object with .pixels and .valid")
+    try:
+        return np.array(pixels, dtype=float), np.asarray(valid, dtype=bool)
+    except (TypeError, ValueError) as exc:
+        raise HookError(f"projector {name!r}: pixels and valid must be numeric arrays ({exc})") from None
 
 
 @dataclass(frozen=True)
 class Calibrator:
     """A named calibration function with the signature of
-    :func:`spherecat.calib.calibrate.calibrate_dataset`."""
+    :func:`spherecat.calib.calibrate.calibrate_dataset`; calling it returns the checked
+    :class:`CalibrationOutput`."""
 
     name: str
     function: Callable
 
-    def __call__(self, dataset_dir, init_center=None, init_radius=None, seed=0):
-        return self.function(dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
+    def __call__(self, dataset_dir, init_center=None, init_radius=None, seed=0) -> CalibrationOutput:
+        result = self.function(dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
+        return check_calibration(result, self.name)
+
+
+def check_calibration(result, name: str) -> CalibrationOutput:
+    """``result`` checked against :class:`CalibratorResult`; HookError naming the
+    calibrator ``name`` and the field that is missing or malformed."""
+    where = f"calibrator {name!r}: result"
+    missing = [k for k in ("mirror", "poses", "std", "covariance", "success", "status", "message")
+               if _field(result, k, _MISSING) is _MISSING]
+    if missing:
+        raise HookError(f"{where}: {type(result).__name__} has no {', '.join(missing)} (see CalibratorResult in "
+                        "spherecat/verify/hooks.py)")
+    mirror = _field(result, "mirror")
+    if mirror is not None and not isinstance(mirror, SphericalMirror):
+        raise HookError(f"{where}.mirror: expected a spherecat.SphericalMirror or None, got {type(mirror).__name__}")
+    std = _field(result, "std")
+    cov = _array(_field(result, "covariance"), f"{where}.covariance", ndim=2)
+    if mirror is not None and (cov.shape[0] < 4 or cov.shape[0] != cov.shape[1]):
+        raise HookError(f"{where}.covariance: expected a square (n, n) matrix with n >= 4, got {cov.shape}")
+    poses = _poses(_field(result, "poses"), f"{where}.poses")
+    return CalibrationOutput(
+        mirror=mirror, poses=poses,
+        std_center=_array(_field(std, "center", None), f"{where}.std.center", shape=(3,)),
+        std_radius=_number(_field(std, "radius", None), f"{where}.std.radius"),
+        covariance=cov[:4, :4] if cov.shape[0] >= 4 else np.full((4, 4), np.nan),
+        success=_typed(_field(result, "success"), (bool, np.bool_), f"{where}.success", bool),
+        status=_typed(_field(result, "status"), str, f"{where}.status", str),
+        message=_typed(_field(result, "message"), str, f"{where}.message", str),
+        rms_px=_number(_field(result, "rms_px", math.nan), f"{where}.rms_px"),
+        sigma_px=_number(_field(result, "sigma_px", math.nan), f"{where}.sigma_px"),
+        time_s=_number(_field(result, "time_s", math.nan), f"{where}.time_s"),
+        nfev=int(_number(_field(result, "nfev", 0), f"{where}.nfev")),
+        n_points=int(_number(_field(result, "n_points", 0), f"{where}.n_points")),
+        n_views=int(_number(_field(result, "n_views", len(poses)), f"{where}.n_views")),
+        correlation_radius_center_distance=_number(
+            _field(result, "correlation_radius_center_distance", math.nan), f"{where}.correlation_radius_center_distance"),
+        pose_std={i: _array(s, f"{where}.pose_std[{i!r}]", shape=(6,)) for i, s in _pairs(
+            _field(result, "pose_std", ()), f"{where}.pose_std")},
+        skipped=[list(s) for s in _pairs(_field(result, "skipped", ()), f"{where}.skipped")],
+        rig=_field(result, "rig", None), result=result,
+    )
+
+
+_MISSING = object()
+
+
+def _field(obj, name: str, default=None):
+    if isinstance(obj, Mapping):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def _pairs(items, where: str) -> list[tuple]:
+    if isinstance(items, (str, bytes)) or not isinstance(items, Sequence):
+        raise HookError(f"{where}: expected a list of (view id, value) pairs, got {type(items).__name__}")
+    for k, item in enumerate(items):
+        if not (isinstance(item, Sequence) and len(item) == 2 and isinstance(item[0], str)):
+            raise HookError(f"{where}[{k}]: expected a (view id, value) pair with a str id, got {item!r:.80}")
+    return [tuple(item) for item in items]
+
+
+def _poses(items, where: str) -> dict:
+    out = {}
+    for view_id, pose in _pairs(items, where):
+        if view_id in out:
+            raise HookError(f"{where}: view {view_id!r} given twice")
+        try:
+            out[view_id] = spherecat.Pose(_field(pose, "rvec"), _field(pose, "tvec"))  # the stable public name
+        except (TypeError, ValueError) as exc:
+            raise HookError(f"{where}[{view_id!r}]: expected rvec (3,) and tvec (3,): {exc}") from None
+    return out
+
+
+def _array(value, where: str, shape=None, ndim=None) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HookError(f"{where}: expected numbers, got {type(value).__name__}") from None
+    if (shape is not None and a.shape != shape) or (ndim is not None and a.ndim != ndim):
+        raise HookError(f"{where}: expected shape {shape or f'of {ndim} dimensions'}, got {a.shape}")
+    return a
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise HookError(f"{where}: expected a number, got {type(value).__name__}")
+    return float(value)
+
+
+def _typed(value, types, where: str, convert):
+    if not isinstance(value, types):
+        raise HookError(f"{where}: expected {convert.__name__}, got {type(value).__name__}")
+    return convert(value)
 
 
 def _default_projector(rig, points):
@@ -92,6 +269,8 @@ def _default_projector(rig, points):
 
 
 def _default_calibrator(dataset_dir, init_center=None, init_radius=None, seed=0):
+    # Imported on use: the model checks resolve the default hooks and need no
+    # calibration stack (scipy.optimize and the resection).
     from spherecat.calib.calibrate import calibrate_dataset
 
     return calibrate_dataset(dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
@@ -102,7 +281,9 @@ def projector(name: str | None = None) -> Projector:
     name = name or "default"
     if name == "default":
         return Projector("default", _default_projector)
-    return Projector(name, _resolve(name, PROJECTORS, "projector"))
+    function = _resolve(name, PROJECTORS, "projector")
+    _check_signature(function, name, "projector", PROJECTOR_CALL, (None, None), {})
+    return Projector(name, function)
 
 
 def calibrator(name: str | None = None) -> Calibrator:
@@ -110,7 +291,24 @@ def calibrator(name: str | None = None) -> Calibrator:
     name = name or "default"
     if name == "default":
         return Calibrator("default", _default_calibrator)
-    return Calibrator(name, _resolve(name, CALIBRATORS, "calibrator"))
+    function = _resolve(name, CALIBRATORS, "calibrator")
+    _check_signature(function, name, "calibrator", CALIBRATOR_CALL, (None,),
+                     {"init_center": None, "init_radius": None, "seed": 0})
+    return Calibrator(name, function)
+
+
+def _check_signature(function, name: str, what: str, call: str, args: tuple, kwargs: dict) -> None:
+    """HookError when ``function`` cannot be called as ``call``. A callable whose
+    signature Python cannot read (some C functions) passes; its result is checked."""
+    try:
+        signature = inspect.signature(function)
+    except (TypeError, ValueError):
+        return
+    try:
+        signature.bind(*args, **kwargs)
+    except TypeError as exc:
+        raise HookError(f"{what} {name!r}: cannot be called as {call}: {exc} "
+                        f"(its signature is {name.rpartition(':')[2]}{signature})") from None
 
 
 def available(group: str) -> list[str]:
@@ -124,7 +322,7 @@ def _resolve(name: str, group: str, what: str) -> Callable:
             return _check_callable(ep.load(), name, what)
     module_name, sep, attr = name.rpartition(":")
     if not sep or not module_name or not attr:
-        raise ValueError(
+        raise HookError(
             f"{what} {name!r}: not a registered {what} (available: {', '.join(available(group))}) "
             "and not of the form module:function or path/to/file.py:function"
         )
@@ -134,17 +332,17 @@ def _resolve(name: str, group: str, what: str) -> Callable:
         try:
             module = importlib.import_module(module_name)
         except ImportError as exc:
-            raise ValueError(f"{what} {name!r}: cannot import module {module_name!r} ({exc})") from None
+            raise HookError(f"{what} {name!r}: cannot import module {module_name!r} ({exc})") from None
     try:
         function = getattr(module, attr)
     except AttributeError:
-        raise ValueError(f"{what} {name!r}: module {module_name!r} has no attribute {attr!r}") from None
+        raise HookError(f"{what} {name!r}: module {module_name!r} has no attribute {attr!r}") from None
     return _check_callable(function, name, what)
 
 
 def _load_file(path: Path, name: str, what: str):
     if not path.is_file():
-        raise ValueError(f"{what} {name!r}: no such file {str(path)!r}")
+        raise HookError(f"{what} {name!r}: no such file {str(path)!r}")
     module_name = f"spherecat_hook_{path.stem}_{abs(hash(str(path.resolve())))}"
     if module_name in sys.modules:
         return sys.modules[module_name]
@@ -161,5 +359,5 @@ def _load_file(path: Path, name: str, what: str):
 
 def _check_callable(obj, name: str, what: str) -> Callable:
     if not callable(obj):
-        raise ValueError(f"{what} {name!r}: resolves to {type(obj).__name__}, which is not callable")
+        raise HookError(f"{what} {name!r}: resolves to {type(obj).__name__}, which is not callable")
     return obj
