@@ -4,6 +4,7 @@ scaled Jacobian), and the constructed hidden / inside points must be what the
 independent brute force and plain geometry say they are."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,3 +116,26 @@ def test_jacobian_check_catches_a_one_percent_error(rig):
     wrong = modelcheck.jacobian_check(ScaledMirrorJacobian(rig.camera, rig.mirror), n=10, seed=2)
     assert wrong["mirror_max_rel_err"] == pytest.approx(0.01, rel=1e-3)
     assert wrong["max_rel_err"] == wrong["mirror_max_rel_err"] and wrong["points_max_rel_err"] <= 1e-7
+
+
+def test_truth_check_is_independent_of_the_projector_that_made_the_truth():
+    """model.truth_fp.* used to compare a projector with truth.json's pixels, which the
+    same projector made (0 by construction). Against the brute force, a projector that
+    is 1 px off is caught even on a truth it made itself, and spherecat's own agrees."""
+    from spherecat.render.truth import Truth, view_truth
+    from spherecat.scene.scenefile import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parent.parent / "scenes" / "quick.toml")
+    views = tuple(view_truth(scene.rig, scene.board, p, i) for i, p in enumerate(scene.poses))
+    made_by_shifted = tuple(dataclasses.replace(v, corners_px=v.corners_px + [1.0, 0.0]) for v in views)
+
+    def one_px_off(rig, points):
+        p = rig.project(points)
+        return p.pixels + np.array([1.0, 0.0]), p.valid
+
+    wrong = modelcheck.truth_check(Truth(scene.name, None, scene.camera, scene.mirror, scene.board, made_by_shifted,
+                                         {}), n=12, project=one_px_off)
+    own = modelcheck.truth_check(Truth(scene.name, None, scene.camera, scene.mirror, scene.board, views, {}), n=12)
+    assert wrong["n"] == own["n"] == 12 and own["n_visible"] > 0
+    assert wrong["max_px"] == pytest.approx(1.0, abs=1e-9)
+    assert own["max_px"] < 1e-9 and own["disagree"] == 0

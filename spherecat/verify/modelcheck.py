@@ -12,6 +12,8 @@ own back-projection (BP) generates the test points.
   :mod:`spherecat.model.reference` on visible, hidden and inside-the-mirror points.
 - :func:`visibility_check`: points hidden behind the ball or inside it, which have no
   visible reflection by geometry, must come out invalid.
+- :func:`truth_check`: the FP on a rendered set's true board corners against the
+  mpmath brute force (not against truth.json's pixels, which spherecat's own FP made).
 - :func:`jacobian_check`: the analytic Jacobians of ``rig.project`` and
   ``rig.backproject`` against central finite differences (with a Richardson step).
 
@@ -26,6 +28,7 @@ import numpy as np
 from spherecat.model.camera import Camera
 from spherecat.verify.hooks import Projector, projector
 from spherecat.model.mirror import SphericalMirror
+from spherecat.model.project import Status
 from spherecat.model.reference import project_reference
 from spherecat.model.rig import Rig
 
@@ -160,6 +163,37 @@ def visibility_check(rig: Rig, n: int = 2000, seed: int = 0, project=None) -> di
         "false_visible": int(v_hidden.sum() + v_inside.sum()),
         "hidden_accepted": int(v_hidden.sum()), "hidden_n": int(len(hidden)),
         "inside_accepted": int(v_inside.sum()), "inside_n": int(len(inside)),
+    }
+
+
+def truth_check(truth, n: int = 60, seed: int = 0, project=None) -> dict:
+    """The FP on a seeded sample of ``n`` true board corners of ``truth`` (a
+    :class:`spherecat.render.truth.Truth`, all views pooled) against the independent
+    mpmath brute force of :mod:`spherecat.model.reference`, through the rig as
+    rendered. A sample, because the brute force costs 20-60 ms a point on this
+    machine (720 corners of the paper scene: 44 s). A corner counts as seen where the
+    projection is valid and inside the image.
+
+    Returns dict(n, n_visible, disagree, mean_px, max_px): ``n`` corners checked,
+    ``n_visible`` of them the brute force sees in the image, ``disagree`` corners on
+    whose visibility the two differ, the pixel errors where both see the corner. (The
+    truth's ``visible`` also applies rules the FP knows nothing of, such as the board
+    blocking the camera's view of the mirror, and its pixels come from spherecat's
+    own FP, so neither is the reference here.)
+    """
+    rig = truth.rig
+    points = np.concatenate([v.corners_cam for v in truth.views])
+    points = points[np.sort(np.random.default_rng(seed).permutation(len(points))[:n])]
+    ref = project_reference(points, rig.camera, rig.mirror)
+    ref_seen = (np.asarray(ref.status) == Status.VISIBLE) & rig.camera.in_image(ref.pixels)
+    pixels, valid = _as_projector(project)(rig, points)
+    seen = valid & rig.camera.in_image(pixels)
+    both = seen & ref_seen
+    err = np.linalg.norm(pixels[both] - ref.pixels[both], axis=-1)
+    return {
+        "n": int(len(points)), "n_visible": int(ref_seen.sum()), "disagree": int((seen != ref_seen).sum()),
+        "mean_px": float(err.mean()) if err.size else float("nan"),
+        "max_px": float(err.max()) if err.size else float("nan"),
     }
 
 
