@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from spherecat.verify.regression import Tolerance, compare, load_baseline, parse_tolerances, table
+from spherecat.verify.regression import Tolerance, check_regression, load_baseline, parse_tolerances, regression_table
 
 
 def _status(rows):
@@ -16,31 +16,31 @@ def _status(rows):
 def test_worse_beyond_tolerance_fails_within_passes():
     tol = {"err": Tolerance("lower", atol=0.005, rtol=0.0)}
     base = {"err": 0.010}
-    assert _status(compare({"err": 0.0149}, base, tol)) == {"err": "ok"}
-    assert _status(compare({"err": 0.0151}, base, tol)) == {"err": "worse"}
+    assert _status(check_regression({"err": 0.0149}, base, tol)) == {"err": "ok"}
+    assert _status(check_regression({"err": 0.0151}, base, tol)) == {"err": "worse"}
     # getting better is never a failure, however large the change
-    assert _status(compare({"err": 0.0}, base, tol)) == {"err": "ok"}
+    assert _status(check_regression({"err": 0.0}, base, tol)) == {"err": "ok"}
 
 
 def test_relative_tolerance_scales_with_the_baseline():
     tol = {"err": Tolerance("lower", atol=0.0, rtol=0.5)}
-    assert _status(compare({"err": 1.49}, {"err": 1.0}, tol)) == {"err": "ok"}
-    assert _status(compare({"err": 1.51}, {"err": 1.0}, tol)) == {"err": "worse"}
-    row = compare({"err": 1.51}, {"err": 1.0}, tol)[0]
+    assert _status(check_regression({"err": 1.49}, {"err": 1.0}, tol)) == {"err": "ok"}
+    assert _status(check_regression({"err": 1.51}, {"err": 1.0}, tol)) == {"err": "worse"}
+    row = check_regression({"err": 1.51}, {"err": 1.0}, tol)[0]
     assert row.allowed == pytest.approx(0.5)
     assert row.change == pytest.approx(0.51)
 
 
 def test_higher_is_better_direction():
     tol = {"found": Tolerance("higher")}
-    assert _status(compare({"found": 14}, {"found": 15}, tol)) == {"found": "worse"}
-    assert _status(compare({"found": 15}, {"found": 15}, tol)) == {"found": "ok"}
-    assert _status(compare({"found": 16}, {"found": 15}, tol)) == {"found": "ok"}
+    assert _status(check_regression({"found": 14}, {"found": 15}, tol)) == {"found": "worse"}
+    assert _status(check_regression({"found": 15}, {"found": 15}, tol)) == {"found": "ok"}
+    assert _status(check_regression({"found": 16}, {"found": 15}, tol)) == {"found": "ok"}
 
 
 def test_missing_new_absent_and_nan():
     tol = {k: Tolerance("lower", atol=1.0) for k in ("gone", "added", "neither", "nan")}
-    rows = compare({"added": 1.0, "nan": math.nan}, {"gone": 1.0, "nan": 0.0}, tol)
+    rows = check_regression({"added": 1.0, "nan": math.nan}, {"gone": 1.0, "nan": 0.0}, tol)
     st = _status(rows)
     assert st == {"gone": "missing", "added": "new", "neither": "absent", "nan": "worse"}
     assert [r.metric for r in rows if r.failed] == ["gone", "nan"]
@@ -48,13 +48,13 @@ def test_missing_new_absent_and_nan():
 
 def test_table_lists_every_guarded_metric_and_marks_failures():
     tol = {"a": Tolerance("lower"), "b": Tolerance("lower")}
-    rows = compare({"a": 1.0, "b": 3.0}, {"a": 1.0, "b": 2.0}, tol)
-    text = table(rows)
+    rows = check_regression({"a": 1.0, "b": 3.0}, {"a": 1.0, "b": 2.0}, tol)
+    text = regression_table(rows)
     lines = text.splitlines()
     assert lines[0].startswith("| metric | baseline | this run")
     assert any(line.startswith("| b |") and "WORSE" in line for line in lines)
     assert any(line.startswith("| a |") and line.rstrip().endswith("ok |") for line in lines)
-    only = table(rows, only_failed=True)
+    only = regression_table(rows, only_failed=True)
     assert "| a |" not in only and "| b |" in only
 
 

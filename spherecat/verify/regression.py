@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from spherecat.verify.runfolder import check_complete
+
 BETTER = ("lower", "higher")
 
 
@@ -42,7 +44,7 @@ class Tolerance:
 
 
 @dataclass(frozen=True)
-class Comparison:
+class RegressionCheck:
     """One guarded metric, compared with its baseline value.
 
     ``change`` is new - baseline, signed so that positive is worse; ``allowed`` is the
@@ -86,11 +88,13 @@ def parse_tolerances(table: dict, source: str = "[regression]") -> dict[str, Tol
 def load_baseline(path: str | Path) -> dict[str, float]:
     """Read the flat ``metrics`` table of a stored run's ``metrics.json``.
 
-    ``path`` may name the file or the folder that holds it.
+    ``path`` may name the file or the folder that holds it; a folder that a run
+    did not finish writing (its INCOMPLETE marker) is refused.
     """
     path = Path(path)
     if path.is_dir():
         path = path / "metrics.json"
+    check_complete(path.parent, "baseline")
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
@@ -103,7 +107,7 @@ def load_baseline(path: str | Path) -> dict[str, float]:
     return {k: v for k, v in metrics.items() if _is_number(v)}
 
 
-def compare(metrics: dict, baseline: dict, tolerances: dict[str, Tolerance]) -> list[Comparison]:
+def check_regression(metrics: dict, baseline: dict, tolerances: dict[str, Tolerance]) -> list[RegressionCheck]:
     """Compare every guarded metric of a run with the baseline, in the tolerances' order."""
     rows = []
     for metric, tol in tolerances.items():
@@ -112,22 +116,22 @@ def compare(metrics: dict, baseline: dict, tolerances: dict[str, Tolerance]) -> 
         new = float(new) if _is_number(new) else None
         old = float(old) if _is_number(old) else None
         if old is None and new is None:
-            rows.append(Comparison(metric, None, None, None, None, "absent"))
+            rows.append(RegressionCheck(metric, None, None, None, None, "absent"))
             continue
         if new is None:
-            rows.append(Comparison(metric, old, None, None, None, "missing"))
+            rows.append(RegressionCheck(metric, old, None, None, None, "missing"))
             continue
         if old is None:
-            rows.append(Comparison(metric, None, new, None, None, "new"))
+            rows.append(RegressionCheck(metric, None, new, None, None, "new"))
             continue
         change = new - old if tol.better == "lower" else old - new
         allowed = tol.atol + tol.rtol * abs(old)
         worse = not math.isfinite(new) or change > allowed
-        rows.append(Comparison(metric, old, new, change, allowed, "worse" if worse else "ok"))
+        rows.append(RegressionCheck(metric, old, new, change, allowed, "worse" if worse else "ok"))
     return rows
 
 
-def table(rows: list[Comparison], only_failed: bool = False) -> str:
+def regression_table(rows: list[RegressionCheck], only_failed: bool = False) -> str:
     """A Markdown table of comparisons (also readable as plain text)."""
     lines = [
         "| metric | baseline | this run | worse by | allowed | status |",
