@@ -37,15 +37,72 @@ from threadpoolctl import threadpool_limits
 from spherecat.io import atomic
 from spherecat.calib import calibrate as cal
 from spherecat.scene.scenefile import load_scene
+from spherecat.verify.thresholds import load_thresholds
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEEDUP_TARGET = 20.0
-TIME_TARGET_S = 2.0
-RADIUS_TARGET_MM = 0.02
-CENTER_TARGET_MM = 0.1
+#: The targets, from the one table of them (validation/thresholds.toml): the speed-up
+#: and time goals of its [targets], the same-optimum limits and the paper scene's
+#: accuracy limits of its [limits] and [scenes.paper.limits].
+THRESHOLDS = load_thresholds()
+SPEEDUP_TARGET = THRESHOLDS.targets["table1.speedup"].min
+TIME_TARGET_S = THRESHOLDS.targets["calib.time_s"].max
+COST_REL_LIMIT = THRESHOLDS.limits["table1.cost_rel_diff"].max
+MIRROR_SIGMA_LIMIT = THRESHOLDS.limits["table1.mirror_diff_sigma"].max
+RADIUS_TARGET_MM = THRESHOLDS.for_scene("paper")["calib.radius.abs_err_mm"].max
+CENTER_TARGET_MM = THRESHOLDS.for_scene("paper")["calib.center.err_mm"].max
 #: Detection noise levels (px per coordinate) for the accuracy table: 0.015 px is what
 #: spherecat's detector measured on a photoreal (8-bit CCD) render of the paper scene.
 LEVELS_PX = (0.015, 0.05)
+
+
+#: The runs of :func:`table1`: (label, calibrate keyword arguments).
+TABLE1_METHODS = (
+    ("analytic", {}),
+    ("2-point FD, dense", {"jacobian": "2-point"}),
+    ("3-point FD, dense", {"jacobian": "3-point"}),
+    ("2-point FD + jac_sparsity", {"jacobian": "2-point", "tr_solver": "lsmr"}),
+    ("analytic, lsmr", {"tr_solver": "lsmr"}),
+)
+
+
+def table1(rig0, board, observations, *, methods=TABLE1_METHODS, truth=None, repeat=1, **kwargs) -> list[dict]:
+    """The paper's Table 1: the same problem with the analytic and finite-difference Jacobians.
+
+    Every run starts from the same initial poses (resection with ``rig0``, done once,
+    not timed) and mirror. ``methods``: [(label, calibrate kwargs)]; the first is the
+    reference: ``speedup`` is this row's solve time over the reference's (how many times
+    faster the reference is), the ``d_*`` columns are differences from its optimum.
+    truth: optional SphericalMirror for error columns. repeat: runs per method, of which
+    the fastest is kept (timings on a shared machine only ever err upwards).
+    Returns one dict per run (times in s, distances in px, mirror in mm).
+    """
+    init = cal.initial_poses(rig0, board, observations)
+    rows = []
+    for label, extra in methods:
+        runs = [cal.calibrate(rig0, board, observations, initial=init, **{**kwargs, **extra}) for _ in range(repeat)]
+        res = min(runs, key=lambda r: r.solve_time_s)
+        row = {
+            "method": label, "jacobian": res.jacobian, "tr_solver": res.tr_solver,
+            "jac_sparsity": res.jac_sparsity,
+            "status": res.status, "solve_time_s": res.solve_time_s, "nfev": res.nfev, "njev": res.njev,
+            "n_residual_calls": res.n_residual_calls, "cost": res.cost, "rms_px": res.rms_px, "mean_px": res.mean_px,
+            "max_px": res.max_px, "min_px": res.min_px,
+            "radius": None if res.mirror is None else res.mirror.radius,
+            "center": None if res.mirror is None else res.mirror.center.tolist(),
+            "std_radius": res.std.radius,
+        }
+        if truth is not None and res.mirror is not None:
+            row["radius_error"] = res.mirror.radius - truth.radius
+            row["center_error"] = (res.mirror.center - truth.center).tolist()
+        rows.append(row)
+    ref = rows[0]
+    for row in rows:
+        row["speedup"] = row["solve_time_s"] / ref["solve_time_s"] if ref["solve_time_s"] > 0 else float("nan")
+        row["d_cost_rel"] = (row["cost"] - ref["cost"]) / ref["cost"] if ref["cost"] > 0 else float("nan")
+        ok = row["radius"] is not None and ref["radius"] is not None
+        row["d_radius"] = row["radius"] - ref["radius"] if ok else None
+        row["d_center"] = float(np.max(np.abs(np.subtract(row["center"], ref["center"])))) if ok else None
+    return rows
 
 
 def problem_from_args(args):
@@ -88,7 +145,7 @@ def evaluation_times(rig0, board, obs, repeat=20):
 def run_table1(rig0, board, obs, truth, repeat):
     best = None
     for _ in range(repeat):
-        rows = cal.table1(rig0, board, obs, truth=truth)
+        rows = table1(rig0, board, obs, truth=truth)
         if best is None:
             best = rows
         else:
@@ -117,7 +174,8 @@ def table1_markdown(meta, rows, times, result, evals):
     analytic = rows[0]
     dense = [r for r in rows if r["jacobian"] != "analytic" and not r["jac_sparsity"]]
     speedups = [r["speedup"] for r in dense]
-    same = all(abs(r["d_cost_rel"]) < 1e-8 and abs(r["d_radius"]) < 1e-3 * analytic["std_radius"] for r in dense)
+    same = all(abs(r["d_cost_rel"]) <= COST_REL_LIMIT and abs(r["d_radius"]) <= MIRROR_SIGMA_LIMIT * analytic["std_radius"]
+               for r in dense)
     lines = [
         "# Table 1: analytic against finite-difference Jacobian",
         "",
@@ -152,7 +210,7 @@ def table1_markdown(meta, rows, times, result, evals):
         f"- analytic >= {SPEEDUP_TARGET:.0f}x faster than dense finite differences: "
         + ", ".join(f"{r['method']} {r['speedup']:.1f}x" for r in dense)
         + (" -> **met**" if min(speedups) >= SPEEDUP_TARGET else " -> **not met**"),
-        "- the same optimum (cost within 1e-8 relative, radius within 1e-3 sigma): "
+        f"- the same optimum (cost within {COST_REL_LIMIT:g} relative, radius within {MIRROR_SIGMA_LIMIT:g} sigma): "
         + ("**met**" if same else "**not met**"),
         f"- the full calibration (initial poses + fit) in <= {TIME_TARGET_S:.0f} s: fastest {min(times):.3f} s, "
         f"median {np.median(times):.3f} s of {len(times)} -> " + ("**met**" if min(times) <= TIME_TARGET_S

@@ -146,21 +146,6 @@ def test_sparse_jacobian_matches_finite_differences(paper):
     assert np.all(dense[:, 4:22][fd[:, 4:22] == 0] == 0)  # a view's rows ignore the other poses
 
 
-def test_table1_rows_reach_the_same_optimum(quick):
-    obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
-    methods = cal.TABLE1_METHODS[:2]
-    rows = cal.table1(start_rig(quick, 0), quick.board, obs, methods=methods, truth=quick.mirror)
-    assert [r["method"] for r in rows] == [m[0] for m in methods]
-    analytic, fd = rows
-    assert analytic["status"] == fd["status"] == "converged"
-    assert abs(fd["d_cost_rel"]) < 1e-8
-    assert abs(fd["d_radius"]) < 1e-3 * analytic["std_radius"]
-    # Finite differences need a residual evaluation per unknown for each Jacobian.
-    assert fd["n_residual_calls"] >= fd["njev"] * (4 + 6 * 4)
-    assert analytic["n_residual_calls"] == analytic["nfev"]
-    assert analytic["speedup"] == 1.0
-
-
 # ------------------------------------------------------------------------- failures
 
 

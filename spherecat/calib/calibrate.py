@@ -21,7 +21,7 @@ Jacobian
     1.3-2.5 mm off, a different answer per start, 200-500 evaluations, against 20-40
     for exact; with tight lsmr tolerances it converges, but 5-10x slower). The finite-difference alternatives
     (``jacobian="2-point" | "3-point"``, optionally with ``jac_sparsity``) exist to
-    reproduce the paper's Table 1 (:func:`table1`).
+    reproduce the paper's Table 1 (benchmarks/bench_calibration.py).
 Bounds
     The centre within a box around the start (half-width ``max(25 mm, r0 / 2)``), the
     radius in ``[r0 / 2, 2 r0]``, the radius capped below the box's distance from the
@@ -670,58 +670,6 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         skipped=skipped, initial_mirror=common["mirror0"], jacobian=common["jacobian"],
         tr_solver=common["tr_solver"], jac_sparsity=common["jac_sparsity"], rig=rig,
     )
-
-
-# ---------------------------------------------------------------------------- Table 1
-
-#: The runs of :func:`table1`: (label, calibrate keyword arguments).
-TABLE1_METHODS = (
-    ("analytic", {}),
-    ("2-point FD, dense", {"jacobian": "2-point"}),
-    ("3-point FD, dense", {"jacobian": "3-point"}),
-    ("2-point FD + jac_sparsity", {"jacobian": "2-point", "tr_solver": "lsmr"}),
-    ("analytic, lsmr", {"tr_solver": "lsmr"}),
-)
-
-
-def table1(rig0, board, observations, *, methods=TABLE1_METHODS, truth=None, repeat=1, **kwargs) -> list[dict]:
-    """The paper's Table 1: the same problem with the analytic and finite-difference Jacobians.
-
-    Every run starts from the same initial poses (resection with ``rig0``, done once,
-    not timed) and mirror. ``methods``: [(label, calibrate kwargs)]; the first is the
-    reference: ``speedup`` is this row's solve time over the reference's (how many times
-    faster the reference is), the ``d_*`` columns are differences from its optimum.
-    truth: optional SphericalMirror for error columns. repeat: runs per method, of which
-    the fastest is kept (timings on a shared machine only ever err upwards).
-    Returns one dict per run (times in s, distances in px, mirror in mm).
-    """
-    init = initial_poses(rig0, board, observations)
-    rows = []
-    for label, extra in methods:
-        runs = [calibrate(rig0, board, observations, initial=init, **{**kwargs, **extra}) for _ in range(repeat)]
-        res = min(runs, key=lambda r: r.solve_time_s)
-        row = {
-            "method": label, "jacobian": res.jacobian, "tr_solver": res.tr_solver,
-            "jac_sparsity": res.jac_sparsity,
-            "status": res.status, "solve_time_s": res.solve_time_s, "nfev": res.nfev, "njev": res.njev,
-            "n_residual_calls": res.n_residual_calls, "cost": res.cost, "rms_px": res.rms_px, "mean_px": res.mean_px,
-            "max_px": res.max_px, "min_px": res.min_px,
-            "radius": None if res.mirror is None else res.mirror.radius,
-            "center": None if res.mirror is None else res.mirror.center.tolist(),
-            "std_radius": res.std.radius,
-        }
-        if truth is not None and res.mirror is not None:
-            row["radius_error"] = res.mirror.radius - truth.radius
-            row["center_error"] = (res.mirror.center - truth.center).tolist()
-        rows.append(row)
-    ref = rows[0]
-    for row in rows:
-        row["speedup"] = row["solve_time_s"] / ref["solve_time_s"] if ref["solve_time_s"] > 0 else float("nan")
-        row["d_cost_rel"] = (row["cost"] - ref["cost"]) / ref["cost"] if ref["cost"] > 0 else float("nan")
-        ok = row["radius"] is not None and ref["radius"] is not None
-        row["d_radius"] = row["radius"] - ref["radius"] if ok else None
-        row["d_center"] = float(np.max(np.abs(np.subtract(row["center"], ref["center"])))) if ok else None
-    return rows
 
 
 # ------------------------------------------------------------------------ data sets, I/O

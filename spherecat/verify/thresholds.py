@@ -6,7 +6,11 @@ path (``calib.radius.abs_err_mm``; units in the name). A limit bounds one metric
 (``min``, ``max``); layers (the file's ``[limits]``, ``[scenes.<name>.limits]``, a suite
 run's ``[run.limits]``) are merged, a later layer winning and an empty table removing an
 inherited limit. The file's ``[regression]`` table holds the tolerances of
-:mod:`spherecat.verify.regression`.
+:mod:`spherecat.verify.regression`, and ``[targets]`` the goals that benchmarks
+(benchmarks/bench_calibration.py) report as met or not: wall-clock goals live there,
+never in a limit, because a time on a shared machine is no pass/fail criterion.
+
+This file is the one table of targets: validate, the benchmarks and the tests read it.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+from spherecat.verify.regression import parse_tolerances
 
 VALIDATION_DIR = Path(__file__).resolve().parents[2] / "validation"
 DEFAULT_THRESHOLDS = VALIDATION_DIR / "thresholds.toml"
@@ -121,12 +127,14 @@ def checks_table(checks: list[Check], only_failed: bool = False) -> str:
 @dataclass(frozen=True)
 class Thresholds:
     """``validation/thresholds.toml``: default limits, per-scene limit overrides (by scene
-    name), and the regression tolerances."""
+    name), the regression tolerances, and the benchmarks' targets (reported, never
+    checked by validate)."""
 
     path: Path | None
     limits: dict[str, Limit | None]
     scenes: dict[str, dict[str, Limit | None]]
     tolerances: dict
+    targets: dict[str, Limit]
 
     def for_scene(self, name: str) -> dict[str, Limit]:
         return merge_limits(self.limits, self.scenes.get(name, {}))
@@ -141,14 +149,14 @@ def load_thresholds(path: str | Path | None = None) -> Thresholds:
         "detect.corner_err.mean_px" = { max = 0.15 }
         [regression]
         "calib.radius.abs_err_mm" = { better = "lower", atol = 0.005, rtol = 0.5 }
+        [targets]                      # reported by benchmarks, never a gate
+        "table1.speedup" = { min = 20 }
     """
-    from spherecat.verify.regression import parse_tolerances
-
     path = Path(path) if path is not None else DEFAULT_THRESHOLDS
     data = read_toml(path, "thresholds")
-    unknown = set(data) - {"limits", "scenes", "regression"}
+    unknown = set(data) - {"limits", "scenes", "regression", "targets"}
     if unknown:
-        raise ValueError(f"{path}: unknown tables {sorted(unknown)} (expected limits, scenes, regression)")
+        raise ValueError(f"{path}: unknown tables {sorted(unknown)} (expected limits, scenes, regression, targets)")
     scenes = {}
     for name, table in data.get("scenes", {}).items():
         if not isinstance(table, dict) or set(table) - {"limits"}:
@@ -159,6 +167,7 @@ def load_thresholds(path: str | Path | None = None) -> Thresholds:
         limits=parse_limits(data.get("limits", {}), f"{path}: limits"),
         scenes=scenes,
         tolerances=parse_tolerances(data.get("regression", {}), f"{path}: regression"),
+        targets=merge_limits(parse_limits(data.get("targets", {}), f"{path}: targets")),
     )
 
 
