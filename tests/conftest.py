@@ -1,7 +1,10 @@
 """Shared fixtures: the paper's Section 5 rig, with and without lens distortion."""
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 import spherecat as sc
 
@@ -37,3 +40,11 @@ def distorted_rig(paper_mirror):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20180408)
+
+
+# Hypothesis draws the same examples on every run, so that a test passes or fails the
+# same way in CI and on any machine (issue 9, item 16). HYPOTHESIS_PROFILE=explore draws
+# fresh examples, for a deliberate search for counter-examples.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

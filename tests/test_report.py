@@ -45,8 +45,13 @@ def _doc():
                   {"id": "view_001", "found": False, "reason": "board not found", "n_corners": 0}],
         "model_checks": {"round_trip": {"distance_mm": 400.0}},
         "residuals": {"normality": {"test": "Shapiro-Wilk", "statistic": 0.99, "p": 0.4, "n": 96}},
-        "table1": [{"method": "analytic", "solve_time_s": 0.1, "speedup": 1.0, "cost": 1.0},
-                   {"method": "2-point FD, dense", "solve_time_s": 3.0, "speedup": 30.0, "cost": 1.0}],
+        "table1": {"this_run": [{"method": "analytic", "status": "converged", "nfev": 12, "cost": 1.0,
+                                 "d_cost_rel": 0.0, "d_mirror_sigma": 0.0},
+                                {"method": "2-point FD, dense", "status": "converged", "nfev": 14, "cost": 1.0,
+                                 "d_cost_rel": 2e-13, "d_mirror_sigma": 4e-6}],
+                   "benchmark": {"source": "reports/calibration/table1.json", "rows": [
+                       {"method": "analytic", "solve_time_s": 0.1, "speedup": 1.0, "cost": 1.0},
+                       {"method": "2-point FD, dense", "solve_time_s": 3.0, "speedup": 30.0, "cost": 1.0}]}},
         "benchmark": {"n": [10, 100], "series": {"FP": [1e-5, 5e-5], "BP": [1e-6, 4e-6]}, "source": "measured"},
         "central": {"sphere": {"reprojection": {"all": {"n": 96, "mean_px": 0.05, "max_px": 0.2, "rms_px": 0.06}}},
                     "central": {"reprojection": {"all": {"n": 96, "mean_px": 0.3, "max_px": 1.1, "rms_px": 0.4}},
@@ -141,7 +146,8 @@ def test_report_shows_failures_regression_and_central(written):
     assert md.startswith("# spherecat validation: toy (FAIL)")
     assert "failed: detect.views_missing" in md
     assert "| calib.reproj.mean_px | 0.04 | 0.05 |" in md
-    assert "| 2-point FD, dense | 3 | 30 | 1 |" in md
+    assert "| 2-point FD, dense | 3 | 30 | 1 |" in md  # the committed timings
+    assert "| 2-point FD, dense | converged | 14 | 1 | 2.000e-13 | 4.000e-06 |" in md  # this run's optimum
     assert "Central baseline" in md and "| reprojection, all | 96 | 0.05 | 0.2 | 0.06 | 0.3 | 1.1 | 0.4 |" in md
     html = (out / "report.html").read_text()
     assert "<b>failed: detect.views_missing</b>" in html

@@ -1,23 +1,40 @@
 """``spherecat validate``: the threshold logic on constructed metrics
 (spherecat.verify.thresholds), the suite and thresholds files (spherecat.verify.suite), the command
-line's errors, and, once, the quick suite end to end (the CI check of the whole chain:
-render, detect, calibrate, compare, report)."""
+line's errors (spherecat.verify.cli), the comparison with the truth (spherecat.verify.metrics),
+the run folder that is never seen half-written, and, once, the quick suite end to end (the CI
+check of the whole chain: render, detect, calibrate, compare, report)."""
 
 import argparse
+import hashlib
+import importlib.util
 import json
 import math
 import os
 import shutil
-import time
 from pathlib import Path
+from types import SimpleNamespace
 
+import hypothesis
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from spherecat.verify import validate
-from spherecat.verify.suite import Options, load_suite
+import spherecat as sc
+from spherecat.calib import calibrate as cal
+from spherecat.render.truth import Truth, view_truth
+from spherecat.scene.scenefile import load_scene
+from spherecat.verify import cli, hooks, validate
+from spherecat.verify.metrics import compare_with_truth
+from spherecat.verify.regression import load_baseline
+from spherecat.verify.runfolder import MARKER
+from spherecat.verify.suite import load_suite
 from spherecat.verify.thresholds import Limit, check_limits, checks_table, load_thresholds, merge_limits, parse_limits
+from spherecat.verify.validate import Options
 
 REPO = Path(__file__).resolve().parent.parent
+#: The cheap options for runs that re-use the quick suite's renders.
+CHEAP = Options(reference_sample=10, truth_sample=5, jacobian_sample=10, visibility_sample=100, table1=False,
+                central=False, benchmark="none")
 
 
 def _status(checks):
@@ -94,51 +111,64 @@ def test_suite_file_errors(tmp_path):
 
 def _args(argv):
     parser = argparse.ArgumentParser()
-    validate.add_arguments(parser)
+    cli.add_arguments(parser)
     return parser.parse_args(argv)
 
 
 def test_command_line_bad_input_exits_2_and_names_the_problem(tmp_path, capsys):
     bad_scene = tmp_path / "bad.toml"
     bad_scene.write_text('name = "bad"\nseed = 1\n[camera]\nwidth = "wide"\n')
-    assert validate.run(_args([str(bad_scene), "--out", str(tmp_path / "o")])) == 2
+    assert cli.run(_args([str(bad_scene), "--out", str(tmp_path / "o")])) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "camera" in err
     assert not (tmp_path / "o" / "renders").exists()
-    assert validate.run(_args(["--suite", "quick", str(bad_scene)])) == 2
+    assert cli.run(_args(["--suite", "quick", str(bad_scene)])) == 2
     assert "not both" in capsys.readouterr().err
-    assert validate.run(_args(["--suite", "quick", "--projector", "nonesuch", "--out", str(tmp_path / "p")])) == 2
+    assert cli.run(_args(["--suite", "quick", "--projector", "nonesuch", "--out", str(tmp_path / "p")])) == 2
     assert "nonesuch" in capsys.readouterr().err
-    assert validate.run(_args(["--suite", "quick", "--baseline", str(tmp_path / "none"), "--out", str(tmp_path)])) == 2
+    assert cli.run(_args(["--suite", "quick", "--baseline", str(tmp_path / "none"), "--out", str(tmp_path)])) == 2
     assert "baseline" in capsys.readouterr().err
 
 
 def test_default_scene_is_found_from_any_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    scene = validate.default_scene()
+    scene = cli.default_scene()
     assert scene.is_absolute() and scene == REPO / "scenes" / "paper.toml" and scene.is_file()
-    monkeypatch.setattr(validate, "DEFAULT_SCENE", tmp_path / "scenes" / "paper.toml")
+    monkeypatch.setattr(cli, "DEFAULT_SCENE", tmp_path / "scenes" / "paper.toml")
     with pytest.raises(ValueError, match="pass a scene file"):
-        validate.default_scene()
+        cli.default_scene()
+
+
+def _digest(folder: Path) -> str:
+    return hashlib.sha256(b"".join((folder / n).read_bytes() for n in ("metrics.json", "calib.json"))).hexdigest()
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    """The quick suite, end to end, through the command line (exit status included)."""
+    """The quick suite, end to end, through the command line (exit status included).
+    Read-only for the tests that use it (each checks the digest of its outputs, so that
+    no test depends on running before another that would overwrite them)."""
     out = tmp_path_factory.mktemp("quick")
-    t0 = time.perf_counter()
-    rc = validate.run(_args(["--suite", "quick", "--out", str(out), "--quiet"]))
-    return out, rc, time.perf_counter() - t0
+    rc = cli.run(_args(["--suite", "quick", "--out", str(out), "--quiet"]))
+    return out, rc, _digest(out / "quick")
+
+
+def _renders_of(quick_run, folder: Path) -> Path:
+    """A new run folder holding a copy of the quick suite's renders."""
+    out, _, digest = quick_run
+    assert _digest(out / "quick") == digest, "a test overwrote the quick suite's outputs"
+    shutil.copytree(out / "quick" / "renders", folder / "renders")
+    return folder
 
 
 def test_quick_suite_passes_end_to_end(quick_run):
-    out, rc, elapsed = quick_run
+    out, rc, _ = quick_run
     run_dir = out / "quick"
     doc = json.loads((run_dir / "metrics.json").read_text())
     failed = [c for c in doc["checks"] if c["status"] in ("FAIL", "MISSING")]
     assert rc == 0, failed
     assert doc["passed"] and json.loads((out / "suite.json").read_text())["passed"]
-    assert elapsed < 120, f"the quick suite must finish within 2 minutes, took {elapsed:.0f} s"
+    assert not (out / MARKER).exists() and not (run_dir / MARKER).exists() and not (run_dir / ".incoming").exists()
     for name in ("report.md", "report.html", "calib.json", "figures/views.png", "figures/residuals.png",
                  "figures/rig.png", "figures/throughput.png", "renders/truth.json", "renders/detections.json"):
         assert (run_dir / name).is_file(), name
@@ -163,16 +193,13 @@ def test_regression_against_the_run_itself_and_a_better_baseline(quick_run, tmp_
     reproj = doc["metrics"]["calib.reproj.mean_px"]
     better = dict(doc, metrics=dict(doc["metrics"], **{"calib.reproj.mean_px": reproj / 10}))
     (tmp_path / "better.json").write_text(json.dumps(better))
-    opts = Options(reference_sample=10, jacobian_sample=10, visibility_sample=100, table1=False,
-                            central=False, benchmark="none")
     th = load_thresholds()
-    shutil.copytree(run_dir / "renders", tmp_path / "same" / "renders")
-    same = validate.validate_scene(REPO / "scenes" / "quick.toml", tmp_path / "same", options=opts,
-                                   baseline=run_dir / "metrics.json", progress=False, limits={},
+    same = validate.validate_scene(REPO / "scenes" / "quick.toml", _renders_of(quick_run, tmp_path / "same"),
+                                   options=CHEAP, baseline=run_dir / "metrics.json", progress=False, limits={},
                                    tolerances=th.tolerances)
     assert same.passed and not any(r.failed for r in same.regression)
-    shutil.copytree(run_dir / "renders", tmp_path / "again" / "renders")  # reused: same scene, same hashes
-    worse = validate.validate_scene(REPO / "scenes" / "quick.toml", tmp_path / "again", options=opts,
+    worse = validate.validate_scene(REPO / "scenes" / "quick.toml", _renders_of(quick_run, tmp_path / "again"),
+                                    options=CHEAP,
                                     baseline=tmp_path / "better.json", progress=False, limits={},
                                     tolerances=th.tolerances)
     assert not worse.passed
@@ -181,10 +208,11 @@ def test_regression_against_the_run_itself_and_a_better_baseline(quick_run, tmp_
     assert "Regression against the baseline" in md and "worse" in md
 
 
-def test_suite_catches_the_paper_literal_projector_end_to_end(quick_run, capsys):
-    out, _, _ = quick_run
-    rc = validate.run(_args(["--suite", "quick", "--out", str(out), "--quiet", "--projector",
-                             f"{REPO / 'examples' / 'paper_literal.py'}:project"]))
+def test_suite_catches_the_paper_literal_projector_end_to_end(quick_run, tmp_path, capsys):
+    out = tmp_path
+    _renders_of(quick_run, out / "quick")
+    rc = cli.run(_args(["--suite", "quick", "--out", str(out), "--quiet", "--projector",
+                        f"{REPO / 'examples' / 'paper_literal.py'}:project"]))
     assert rc == 1
     err = capsys.readouterr().err
     assert "model.visibility.false_visible" in err and "FAIL" in err
@@ -206,13 +234,11 @@ def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0):
 
 
 def test_a_failed_calibration_is_a_failed_check_not_a_crash(quick_run, tmp_path, capsys):
-    out, _, _ = quick_run
     (tmp_path / "failing.py").write_text(FAILING_CALIBRATOR)
-    shutil.copytree(out / "quick" / "renders", tmp_path / "run" / "renders")
-    opts = Options(reference_sample=10, jacobian_sample=10, visibility_sample=100, table1=False,
-                            benchmark="none")
-    res = validate.validate_scene(REPO / "scenes" / "quick.toml", tmp_path / "run", options=opts, progress=False,
-                                  calibrator=f"{tmp_path / 'failing.py'}:calibrate")
+    opts = Options(reference_sample=10, truth_sample=5, jacobian_sample=10, visibility_sample=100, table1=False,
+                   benchmark="none")
+    res = validate.validate_scene(REPO / "scenes" / "quick.toml", _renders_of(quick_run, tmp_path / "run"),
+                                  options=opts, progress=False, calibrator=f"{tmp_path / 'failing.py'}:calibrate")
     assert not res.passed
     failed = {c.metric: c.status for c in res.checks if c.failed}
     assert failed["calib.success"] == "FAIL" and failed["calib.radius.abs_err_mm"] == "FAIL"
@@ -223,18 +249,7 @@ def test_a_failed_calibration_is_a_failed_check_not_a_crash(quick_run, tmp_path,
 
 def test_compare_measures_constructed_errors():
     """Detections offset by a known amount, a calibration off by known mirror and pose
-    errors: compare() must report exactly those errors."""
-    from types import SimpleNamespace
-
-    import numpy as np
-    from scipy.spatial.transform import Rotation
-
-    import spherecat as sc
-    from spherecat.verify import hooks
-    from spherecat.scene.scenefile import load_scene
-    from spherecat.render.truth import Truth, view_truth
-    from spherecat.scene.posegen import Pose
-
+    errors: compare_with_truth() must report exactly those errors."""
     scene = load_scene(REPO / "scenes" / "quick.toml")
     views = tuple(view_truth(scene.rig, scene.board, p, i) for i, p in enumerate(scene.poses))
     truth = Truth(scene.name, None, scene.camera, scene.mirror, scene.board, views, {})
@@ -246,14 +261,14 @@ def test_compare_measures_constructed_errors():
     # about their own x axis and moved by (0.3, 0, 0.4) mm (0.5 mm)
     mirror = sc.SphericalMirror(scene.mirror.center + [0.0, 0.0, 1.2], scene.mirror.radius - 0.5)
     turn = Rotation.from_euler("x", 0.2, degrees=True)
-    poses = [(v.id, Pose((Rotation.from_rotvec(v.rvec.copy()) * turn).as_rotvec(), v.tvec + [0.3, 0.0, 0.4]))
+    poses = [(v.id, sc.Pose((Rotation.from_rotvec(v.rvec.copy()) * turn).as_rotvec(), v.tvec + [0.3, 0.0, 0.4]))
              for v in views]
     std = SimpleNamespace(center=np.array([0.1, 0.1, 0.6]), radius=0.25)
-    calib = SimpleNamespace(mirror=mirror, poses=poses, std=std, covariance=np.diag([0.1, 0.1, 0.6, 0.25]) ** 2,
-                            success=True, status="converged", message="", rms_px=0.0, time_s=0.0, nfev=1,
-                            n_points=0)
-    cmp = validate.compare(truth, detections, calib, hooks.projector())
-    m = cmp.metrics
+    calib = hooks.check_calibration(SimpleNamespace(
+        mirror=mirror, poses=poses, std=std, covariance=np.diag([0.1, 0.1, 0.6, 0.25]) ** 2, success=True,
+        status="converged", message="", rms_px=0.0, time_s=0.0, nfev=1, n_points=0), "constructed")
+    cmp = compare_with_truth(truth, detections, calib, hooks.projector())
+    m = cmp.metrics()
     assert m["detect.views_found"] == len(views) - 1 and m["detect.views_missing"] == 1
     assert m["detect.corner_err.mean_px"] == pytest.approx(0.05, abs=1e-12)
     assert m["detect.corner_err.max_px"] == pytest.approx(0.05, abs=1e-12)
@@ -263,6 +278,204 @@ def test_compare_measures_constructed_errors():
     assert m["pose.rot_err.max_deg"] == pytest.approx(0.2) and m["pose.rot_err.mean_deg"] == pytest.approx(0.2)
     assert m["pose.trans_err.max_mm"] == pytest.approx(0.5)
     # the re-projection through the wrong mirror and poses is off from the detections
-    assert m["calib.reproj.mean_px"] > 0.05 and len(cmp.residuals) == (len(views) - 1) * scene.board.n
-    assert m["model.truth_fp.max_px"] == 0.0 and m["model.truth_fp.disagree"] == 0
+    assert m["calib.reproj.mean_px"] > 0.05 and len(cmp.residuals.residuals) == (len(views) - 1) * scene.board.n
     assert [r["found"] for r in cmp.views] == [True, False] + [True] * (len(views) - 2)
+
+
+# --------------------------------------------------------------------------- honest gates (issue 9, items 13, 16)
+
+
+def _gated_metrics():
+    """Every metric that a limit or a regression tolerance of validation/ names."""
+    th = load_thresholds()
+    names = set(th.limits) | set(th.tolerances) | {m for table in th.scenes.values() for m in table}
+    for suite in ("quick", "paper", "stress"):
+        names |= {m for run in load_suite(suite).runs for m in run.limits}
+    return names
+
+
+def test_no_gate_is_a_wall_clock_time():
+    """Timings are reported, never a pass/fail criterion: no limit or tolerance in
+    validation/ names a time or a speed-up (table1.speedup and calib.time_s were)."""
+    timed = {m for m in _gated_metrics() if "time" in m or "speedup" in m}
+    assert timed == set()
+    assert load_thresholds().targets["table1.speedup"].min > 1  # the goal itself is still written down
+
+
+def test_hypothesis_runs_derandomised():
+    """The property tests draw the same examples on every run (tests/conftest.py)."""
+    assert hypothesis.settings().derandomize and hypothesis.settings().database is None
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_calibration", REPO / "benchmarks" / "bench_calibration.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_table1_harness_rows_reach_the_same_optimum():
+    """The timing harness (benchmarks/bench_calibration.py): the analytic and the finite-
+    difference fits from one start reach the same optimum, within the thresholds file's
+    limits, and finite differences need a residual evaluation per unknown per Jacobian."""
+    bench = _bench()
+    quick = load_scene(REPO / "scenes" / "quick.toml")
+    obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
+    rig0 = quick.rig.with_mirror(cal.perturbed_mirror(quick.mirror, 0))
+    rows = bench.table1(rig0, quick.board, obs, methods=bench.TABLE1_METHODS[:2], truth=quick.mirror)
+    analytic, fd = rows
+    limits = load_thresholds().limits
+    assert analytic["status"] == fd["status"] == "converged"
+    assert abs(fd["d_cost_rel"]) <= limits["table1.cost_rel_diff"].max
+    assert abs(fd["d_radius"]) <= limits["table1.mirror_diff_sigma"].max * analytic["std_radius"]
+    assert fd["n_residual_calls"] >= fd["njev"] * (4 + 6 * len(quick.poses))
+    assert analytic["n_residual_calls"] == analytic["nfev"]
+
+
+def test_jacobian_agreement_is_deterministic_and_within_its_limits():
+    """validate's Table 1 check on synthetic detections: the same optimum with either
+    Jacobian, and the same numbers on a second run (nothing timed)."""
+    quick = load_scene(REPO / "scenes" / "quick.toml")
+    views = tuple(view_truth(quick.rig, quick.board, p, i) for i, p in enumerate(quick.poses))
+    truth = Truth(quick.name, None, quick.camera, quick.mirror, quick.board, views, {})
+    noisy = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=3,
+                                       ids=[v.id for v in views])
+    detections = {i: (np.where(ok[:, None], px, np.nan), True, "") for i, px, ok in noisy}
+    rows = validate.jacobian_agreement(truth, detections, seed=1)
+    assert rows == validate.jacobian_agreement(truth, detections, seed=1)
+    assert [r["method"] for r in rows] == ["analytic", "2-point FD, dense"] and rows[0]["status"] == "converged"
+    checks = check_limits(validate.jacobian_agreement_metrics(rows), load_thresholds().limits)
+    assert {c.metric: c.status for c in checks if c.metric.startswith("table1.")} == {
+        "table1.cost_rel_diff": "ok", "table1.mirror_diff_sigma": "ok"}
+
+
+# --------------------------------------------------------------------------- the run folder (issue 9, item 5)
+
+
+def test_a_killed_revalidation_never_mixes_two_runs(quick_run, foreign, tmp_path, monkeypatch):
+    """Re-validating a finished folder with other settings and dying after calib.json
+    was made: the folder keeps the earlier run's outputs, whole, marked INCOMPLETE, and
+    refuses to be a baseline; the next finished run replaces all of them and the mark."""
+    folder = _renders_of(quick_run, tmp_path / "run")
+    scene = REPO / "scenes" / "quick.toml"
+    validate.validate_scene(scene, folder, options=CHEAP, progress=False)
+    before = {n: (folder / n).read_bytes() for n in ("metrics.json", "calib.json", "report.md")}
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt("killed after calib.json")
+
+    monkeypatch.setattr(validate, "_figures", killed)
+    other = Options(reference_sample=12, truth_sample=5, jacobian_sample=10, visibility_sample=100, table1=False,
+                    central=False, benchmark="none")
+    with pytest.raises(KeyboardInterrupt):
+        validate.validate_scene(scene, folder, options=other, progress=False, calibrator=f"{foreign}:calibrate")
+    assert (folder / ".incoming" / "calib.json").is_file()  # the new run got that far
+    assert {n: (folder / n).read_bytes() for n in before} == before
+    assert (folder / MARKER).is_file()
+    with pytest.raises(ValueError, match="INCOMPLETE"):
+        load_baseline(folder)
+    monkeypatch.undo()
+    validate.validate_scene(scene, folder, options=other, progress=False, calibrator=f"{foreign}:calibrate")
+    doc = json.loads((folder / "metrics.json").read_text())
+    assert doc["calibrator"].endswith(":calibrate") and doc["model_checks"]["reference"]["n"] != json.loads(
+        before["metrics.json"])["model_checks"]["reference"]["n"]
+    assert json.loads((folder / "calib.json").read_text())["status"] == doc["calibration"]["status"]
+    assert not (folder / MARKER).exists() and not (folder / ".incoming").exists()
+    assert load_baseline(folder)
+
+
+# --------------------------------------------------------------------------- hooks at the boundary (items 10, 15)
+
+#: A calibrator that is not spherecat's: it reads the truth file, nudges the mirror and
+#: returns a plain mapping shaped as hooks.CalibratorResult says.
+FOREIGN_CALIBRATOR = '''
+import json
+from pathlib import Path
+
+import numpy as np
+import spherecat
+
+
+def calibrate(dataset_dir, init_center=None, init_radius=None, seed=0):
+    truth = json.loads((Path(dataset_dir) / "truth.json").read_text())
+    m = truth["mirror"]
+    return {
+        "mirror": spherecat.SphericalMirror(np.add(m["center"], [0.0, 0.0, 0.3]), m["radius"] + 0.1),
+        "poses": [(v["id"], {"rvec": v["rvec"], "tvec": v["tvec"]}) for v in truth["views"]],
+        "std": {"center": [0.1, 0.1, 0.3], "radius": 0.1},
+        "covariance": np.diag([0.1, 0.1, 0.3, 0.1]) ** 2,
+        "success": True, "status": "converged", "message": "read from truth.json",
+    }
+
+
+def no_covariance(dataset_dir, init_center=None, init_radius=None, seed=0):
+    out = calibrate(dataset_dir)
+    del out["covariance"]
+    return out
+'''
+
+
+@pytest.fixture(scope="module")
+def foreign(tmp_path_factory):
+    """The file of FOREIGN_CALIBRATOR."""
+    path = tmp_path_factory.mktemp("hooks") / "foreign_calibrator.py"
+    path.write_text(FOREIGN_CALIBRATOR)
+    return str(path)
+
+
+def test_a_foreign_calibrator_shaped_as_documented_is_compared(quick_run, foreign, tmp_path):
+    res = validate.validate_scene(REPO / "scenes" / "quick.toml", _renders_of(quick_run, tmp_path / "run"),
+                                  options=CHEAP, progress=False, calibrator=f"{foreign}:calibrate", limits={})
+    m = res.doc["metrics"]
+    assert m["calib.radius.err_mm"] == pytest.approx(0.1) and m["calib.center.err_mm"] == pytest.approx(0.3)
+    assert m["calib.mirror.mahalanobis"] == pytest.approx(np.sqrt(2.0))
+    assert m["pose.rot_err.max_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert json.loads((tmp_path / "run" / "calib.json").read_text())["status"] == "converged"
+
+
+@pytest.mark.parametrize("flag, hook, words", [
+    ("--projector", "math:sqrt", ["projector 'math:sqrt'", "cannot be called as project(rig, points)"]),
+    ("--projector", "builtins:print", ["projector 'builtins:print'", "returned NoneType"]),
+    ("--calibrator", "builtins:print", ["calibrator 'builtins:print'", "cannot be called as calibrate("]),
+])
+def test_broken_hooks_exit_2_with_a_clear_message(flag, hook, words, tmp_path, capsys):
+    rc = cli.run(_args([str(REPO / "scenes" / "quick.toml"), "--out", str(tmp_path / "o"), "--quiet", flag, hook]))
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and all(w in err for w in words), err
+    assert not (tmp_path / "o").exists()  # refused before anything ran
+
+
+def test_a_calibrator_result_breaking_the_contract_exits_2(quick_run, foreign, tmp_path, capsys):
+    folder = _renders_of(quick_run, tmp_path / "run")
+    rc = cli.run(_args([str(REPO / "scenes" / "quick.toml"), "--out", str(folder), "--quiet",
+                        "--calibrator", f"{foreign}:no_covariance"]))
+    err = capsys.readouterr().err
+    assert rc == 2 and "no_covariance" in err and "has no covariance" in err, err
+
+
+# --------------------------------------------------------------------------- paths (issue 9, item 2)
+
+
+def test_suite_run_names_cannot_leave_the_output_folder(tmp_path):
+    (tmp_path / "thresholds.toml").write_text("[limits]\n")
+    for name in ("../../escaped_run", "/tmp/abs", "a/b", "..", ""):
+        (tmp_path / "s.toml").write_text(f'[[run]]\nscene = "{REPO}/scenes/quick.toml"\nname = {json.dumps(name)}\n')
+        with pytest.raises(ValueError, match="not a plain name") as info:
+            load_suite(str(tmp_path / "s.toml"))
+        assert "s.toml: run[0]: name" in str(info.value)
+
+
+def test_a_scene_name_that_is_a_path_deletes_nothing(tmp_path, monkeypatch, capsys):
+    """Without --out the scene's name picks the folder: a name that is the absolute path
+    of another folder is refused, and --rerender deletes nothing there."""
+    victim = tmp_path / "victim"
+    (victim / "renders").mkdir(parents=True)
+    (victim / "renders" / "keep.txt").write_text("precious")
+    text = (REPO / "scenes" / "quick.toml").read_text()
+    scene = tmp_path / "e.toml"
+    scene.write_text(text.replace('name = "quick"', f'name = "{victim}"'))
+    assert f'name = "{victim}"' in scene.read_text()
+    monkeypatch.chdir(tmp_path)
+    assert cli.run(_args([str(scene), "--rerender", "--quiet"])) == 2
+    assert "name" in capsys.readouterr().err
+    assert (victim / "renders" / "keep.txt").read_text() == "precious"

@@ -200,19 +200,28 @@ h1{border-bottom:2px solid #444}h2{border-bottom:1px solid #ccc;margin-top:1.6em
 # --------------------------------------------------------------------------- validation report
 
 
-#: Table 1's columns in the report (spherecat.calib.calibrate.table1's row keys).
+#: Table 1's columns in the report: the committed benchmark's rows
+#: (benchmarks/bench_calibration.py's ``table1``) and this run's agreement check
+#: (spherecat.verify.validate.jacobian_agreement).
 TABLE1_COLUMNS = ("method", "status", "solve_time_s", "speedup", "nfev", "n_residual_calls", "cost", "d_cost_rel",
                   "rms_px", "max_px", "min_px", "d_radius")
+AGREEMENT_COLUMNS = ("method", "status", "nfev", "cost", "d_cost_rel", "radius", "d_mirror_sigma")
 
 
 def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
     """Lay out a validation run (``doc``: the metrics.json document, see
     docs/validation.md) with its figures (by name: views, residuals, rig, throughput,
-    central) as a :class:`Report`."""
-    m = doc.get("metrics", {})
+    central) as a :class:`Report`, one section function each."""
     scene = doc.get("scene", {})
-    verdict = "PASS" if doc.get("passed") else "FAIL"
-    rep = Report(f"spherecat validation: {scene.get('name', '?')} ({verdict})")
+    rep = Report(f"spherecat validation: {scene.get('name', '?')} ({'PASS' if doc.get('passed') else 'FAIL'})")
+    for section in (_intro_section, _summary_section, _checks_section, _regression_section, _model_section,
+                    _chain_section, _table1_section, _throughput_section, _baseline_section, _timings_section):
+        section(rep, doc, figures)
+    return rep
+
+
+def _intro_section(rep: Report, doc: dict, figures: dict) -> None:
+    scene = doc.get("scene", {})
     total = doc.get("timings_s", {}).get("total")
     rep.paragraph(
         f"Scene `{scene.get('file', '?')}` (seed {scene.get('seed', '?')})"
@@ -222,19 +231,26 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
         + f" Run {doc.get('started', '?')}" + (f", {fmt(float(total))} s in all." if total is not None else ".")
     )
 
-    rep.heading("Summary")
-    cal, truth = doc.get("calibration", {}), doc.get("truth", {})
+
+def _mirror_rows(cal: dict, truth: dict) -> list[list]:
+    if not (cal.get("mirror") and truth.get("mirror")):
+        return []
     rows = []
-    if cal.get("mirror") and truth.get("mirror"):
-        names = ("radius (mm)", "centre x (mm)", "centre y (mm)", "centre z (mm)")
-        tv = [truth["mirror"]["radius"], *truth["mirror"]["center"]]
-        ev = [cal["mirror"]["radius"], *cal["mirror"]["center"]]
-        sv = [cal.get("std", {}).get("radius"), *(cal.get("std", {}).get("center") or [None] * 3)]
-        for name, t, e, s in zip(names, tv, ev, sv):
-            err = None if e is None or t is None else e - t
-            sig = None if err is None or not s else abs(err) / s
-            rows.append([name, t, e, s, err, sig])
-    rep.table(["mirror parameter", "truth", "estimate", "std", "error", "|error| / std"], rows)
+    names = ("radius (mm)", "centre x (mm)", "centre y (mm)", "centre z (mm)")
+    tv = [truth["mirror"]["radius"], *truth["mirror"]["center"]]
+    ev = [cal["mirror"]["radius"], *cal["mirror"]["center"]]
+    sv = [cal.get("std", {}).get("radius"), *(cal.get("std", {}).get("center") or [None] * 3)]
+    for name, t, e, s in zip(names, tv, ev, sv):
+        err = None if e is None or t is None else e - t
+        rows.append([name, t, e, s, err, None if err is None or not s else abs(err) / s])
+    return rows
+
+
+def _summary_section(rep: Report, doc: dict, figures: dict) -> None:
+    m = doc.get("metrics", {})
+    rep.heading("Summary")
+    rep.table(["mirror parameter", "truth", "estimate", "std", "error", "|error| / std"],
+              _mirror_rows(doc.get("calibration", {}), doc.get("truth", {})))
     rep.table(["headline", "value"], [
         ["views found", f"{_i(m.get('detect.views_found'))} / {_i(m.get('detect.views_total'))}"],
         ["detected vs true corners, mean / max (px)",
@@ -250,6 +266,8 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
          f"{fmt(m.get('model.round_trip.mean_px'))} / {fmt(m.get('model.round_trip.max_px'))}"],
     ], align="lr")
 
+
+def _checks_section(rep: Report, doc: dict, figures: dict) -> None:
     checks = doc.get("checks", [])
     failed = [c for c in checks if c["status"] in ("FAIL", "MISSING")]
     rep.heading("Threshold checks")
@@ -258,34 +276,42 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
     rep.table(["metric", "value", "limit", "status"],
               [[c["metric"], c["value"], c["limit"], c["status"]] for c in checks], align="lrll")
 
-    if doc.get("regression"):
-        reg = doc["regression"]
-        bad = [r for r in reg["rows"] if r["status"] in ("worse", "missing")]
-        rep.heading("Regression against the baseline")
-        rep.paragraph(f"Baseline `{reg['baseline']}`: " + (f"**{len(bad)} metrics worse than allowed.**" if bad
-                                                           else "no metric worse than its tolerance."))
-        rep.table(["metric", "baseline", "this run", "worse by", "allowed", "status"],
-                  [[r["metric"], r["baseline"], r["value"], r["change"], r["allowed"], r["status"]]
-                   for r in reg["rows"]],
-                  align="lrrrrl")
 
-    rep.heading("1. Model checks")
+def _regression_section(rep: Report, doc: dict, figures: dict) -> None:
+    reg = doc.get("regression")
+    if not reg:
+        return
+    bad = [r for r in reg["rows"] if r["status"] in ("worse", "missing")]
+    rep.heading("Regression against the baseline")
+    rep.paragraph(f"Baseline `{reg['baseline']}`: " + (f"**{len(bad)} metrics worse than allowed.**" if bad
+                                                       else "no metric worse than its tolerance."))
+    rep.table(["metric", "baseline", "this run", "worse by", "allowed", "status"],
+              [[r["metric"], r["baseline"], r["value"], r["change"], r["allowed"], r["status"]] for r in reg["rows"]],
+              align="lrrrrl")
+
+
+def _model_section(rep: Report, doc: dict, figures: dict) -> None:
     mc = doc.get("model_checks", {})
+    rep.heading("1. Model checks")
     rep.paragraph(
         "Back-projection of every pixel centre, a point "
         f"{fmt(mc.get('round_trip', {}).get('distance_mm'))} mm along each reflected ray, and its forward "
         "projection (the paper's Section 5); FP against the independent brute force "
-        "(`spherecat.model.reference`, Fermat's principle in mpmath) on a sample; points hidden behind the mirror "
-        "and inside it, which must come out invalid; the analytic Jacobians against finite differences."
+        "(`spherecat.model.reference`, Fermat's principle in mpmath) on a sample, and on a sample of the "
+        "rendered true corners (`model.truth_fp.*`); points hidden behind the mirror and inside it, which must "
+        "come out invalid; the analytic Jacobians against finite differences."
     )
-    rep.table(["metric", "value"], [[k, v] for k, v in m.items() if k.startswith("model.")], align="lr")
+    rep.table(["metric", "value"], [[k, v] for k, v in doc.get("metrics", {}).items() if k.startswith("model.")],
+              align="lr")
 
+
+def _chain_section(rep: Report, doc: dict, figures: dict) -> None:
+    cal = doc.get("calibration", {})
     rep.heading("2. Detection, calibration and poses")
-    cal_line = (f"Calibration status `{cal.get('status', '?')}`: {cal.get('message', '')} "
-                f"{_i(cal.get('n_points'))} corners in {_i(cal.get('n_views'))} views, {_i(cal.get('nfev'))} "
-                f"evaluations, {fmt(cal.get('time_s'))} s; corr(radius, |centre|) = "
-                f"{fmt(cal.get('correlation_radius_center_distance'))}.")
-    rep.paragraph(cal_line)
+    rep.paragraph(f"Calibration status `{cal.get('status', '?')}`: {cal.get('message', '')} "
+                  f"{_i(cal.get('n_points'))} corners in {_i(cal.get('n_views'))} views, {_i(cal.get('nfev'))} "
+                  f"evaluations, {fmt(cal.get('time_s'))} s; corr(radius, |centre|) = "
+                  f"{fmt(cal.get('correlation_radius_center_distance'))}.")
     rep.table(["view", "found", "reason", "corners", "corner err mean (px)", "corner err max (px)",
                "reproj mean (px)", "rotation err (deg)", "translation err (mm)", "translation err (max sigma)"],
               [[v["id"], v["found"], v.get("reason") or "", v.get("n_corners"), v.get("corner_err_mean_px"),
@@ -299,36 +325,54 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
         nt = res["normality"]
         rep.paragraph(f"Normality of the x errors ({nt.get('test')}, n = {_i(nt.get('n'))}): statistic "
                       f"{fmt(nt.get('statistic'))}, p = {fmt(nt.get('p'))}. x errors: mean "
-                      f"{fmt(res.get('x_mean_px'))} px, "
-                      f"sd {fmt(res.get('x_std_px'))} px; y errors: mean {fmt(res.get('y_mean_px'))} px, "
-                      f"sd {fmt(res.get('y_std_px'))} px.")
+                      f"{fmt(res.get('x_mean_px'))} px, sd {fmt(res.get('x_std_px'))} px; y errors: mean "
+                      f"{fmt(res.get('y_mean_px'))} px, sd {fmt(res.get('y_std_px'))} px.")
 
-    if doc.get("table1"):
-        rep.heading("3. Table 1: analytic Jacobian against finite differences")
-        rep.paragraph("The same problem from the same start; speedup: this run's solve time over the analytic "
-                      "one; d_cost_rel: relative difference of the final cost from the analytic run's; "
-                      "d_radius: difference of the radius (mm). All columns are in metrics.json.")
-        columns = [c for c in TABLE1_COLUMNS if any(c in r for r in doc["table1"])]
-        rep.table(columns, [[r.get(c) for c in columns] for r in doc["table1"]])
 
-    if "throughput" in figures or doc.get("benchmark"):
-        rep.heading("4. Projection throughput (Figure 4)")
-        bench = doc.get("benchmark") or {}
-        if bench.get("source"):
-            rep.paragraph(f"Source: {bench['source']}.")
-        if bench.get("n"):
-            header = ["n"] + [f"{k} (points/s)" for k in bench["series"]]
-            rep.table(header, [[n] + [n / s[i] if s[i] and math.isfinite(s[i]) else None
-                                      for s in bench["series"].values()] for i, n in enumerate(bench["n"])])
-        if "throughput" in figures:
-            rep.figure(figures["throughput"])
+def _table1_section(rep: Report, doc: dict, figures: dict) -> None:
+    t1 = doc.get("table1")
+    if not t1:
+        return
+    rep.heading("3. Table 1: analytic Jacobian against finite differences")
+    rep.paragraph("This run's detections, calibrated from one start with the analytic Jacobian and with dense "
+                  "2-point finite differences: both must reach the same optimum (d_cost_rel: relative difference "
+                  "of the final cost; d_mirror_sigma: largest difference of a mirror parameter in the analytic "
+                  "fit's std). Deterministic; nothing here is timed.")
+    columns = [c for c in AGREEMENT_COLUMNS if any(c in r for r in t1["this_run"])]
+    rep.table(columns, [[r.get(c) for c in columns] for r in t1["this_run"]])
+    bench = t1.get("benchmark")
+    if bench:
+        rep.paragraph(f"Timings: the committed benchmark, {bench['source']}; speedup: the method's solve time "
+                      "over the analytic one's. Reported, never a pass/fail criterion.")
+        columns = [c for c in TABLE1_COLUMNS if any(c in r for r in bench["rows"])]
+        rep.table(columns, [[r.get(c) for c in columns] for r in bench["rows"]])
 
-    if doc.get("central"):
-        rep.heading("5. Central baseline: Mei unified model against the sphere model")
-        _central_section(rep, doc["central"])
-        if "central" in figures:
-            rep.figure(figures["central"])
 
+def _throughput_section(rep: Report, doc: dict, figures: dict) -> None:
+    bench = doc.get("benchmark") or {}
+    if "throughput" not in figures and not bench:
+        return
+    rep.heading("4. Projection throughput (Figure 4)")
+    if bench.get("source"):
+        rep.paragraph(f"Source: {bench['source']}.")
+    if bench.get("n"):
+        header = ["n"] + [f"{k} (points/s)" for k in bench["series"]]
+        rep.table(header, [[n] + [n / s[i] if s[i] and math.isfinite(s[i]) else None for s in bench["series"].values()]
+                           for i, n in enumerate(bench["n"])])
+    if "throughput" in figures:
+        rep.figure(figures["throughput"])
+
+
+def _baseline_section(rep: Report, doc: dict, figures: dict) -> None:
+    if not doc.get("central"):
+        return
+    rep.heading("5. Central baseline: Mei unified model against the sphere model")
+    _central_section(rep, doc["central"])
+    if "central" in figures:
+        rep.figure(figures["central"])
+
+
+def _timings_section(rep: Report, doc: dict, figures: dict) -> None:
     rep.heading("Timings")
     rep.table(["step", "seconds"], [[k, v] for k, v in doc.get("timings_s", {}).items()], align="lr")
     render = doc.get("render")
@@ -340,7 +384,6 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
     if host:
         rep.paragraph("Host: " + ", ".join(f"{k} {v}" for k, v in host.items() if not isinstance(v, dict))
                       + ". Versions: " + ", ".join(f"{k} {v}" for k, v in host.get("versions", {}).items()) + ".")
-    return rep
 
 
 def _central_section(rep: Report, central: dict) -> None:

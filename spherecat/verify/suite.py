@@ -1,49 +1,27 @@
-"""Validation suites: reading ``validation/NAME.toml`` into a :class:`Suite`, the scenes
-(``[[run]]``, with overrides and per-run limits), thresholds and :class:`Options` that
-:func:`spherecat.verify.validate.run_suite` runs. Paths in a suite file are relative to it.
+"""Validation suites: ``validation/NAME.toml`` read into a :class:`Suite` (the scenes,
+``[[run]]`` with overrides and per-run limits, the thresholds and the
+:class:`spherecat.verify.validate.Options`), and :func:`run_suite`, which validates each
+run into ``OUT/<run name>/`` and writes ``OUT/suite.md`` and ``suite.json``. Paths in a
+suite file are relative to it; run and suite names are plain names (:func:`plain_name`),
+so that every folder derived from them lies inside the output folder.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import re
+import sys
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from spherecat.verify.thresholds import VALIDATION_DIR, Thresholds, load_thresholds, parse_limits, read_toml
+from spherecat.io.atomic import write_bytes, write_json
+from spherecat.verify.runfolder import RunFolder, check_complete
+from spherecat.verify.thresholds import (VALIDATION_DIR, Thresholds, load_thresholds, merge_limits, parse_limits,
+                                         read_toml)
+from spherecat.verify.validate import Options, RunResult, display_path, validate_scene
 
-
-@dataclass(frozen=True)
-class Options:
-    """What a validation run does besides the chain itself (a suite's ``[options]``).
-
-    reference_sample: points checked against the brute-force FP; jacobian_sample: points
-    whose Jacobians are checked against finite differences; visibility_sample: hidden
-    and inside-the-mirror points (of each kind) that must come out invalid;
-    round_trip_distance: mm along each reflected ray; table1: run the finite-difference
-    calibration of Table 1; benchmark: "auto" (the committed benchmark,
-    reports/benchmark/projection.json, with the per-point loop, when it exists, else
-    "short"), "short" (measure FP/BP throughput for n up to benchmark_max_n points in
-    this run) or "none"; central: fit the central (Mei unified) baseline on the same
-    detections.
-    """
-
-    reference_sample: int = 200
-    jacobian_sample: int = 100
-    visibility_sample: int = 2000
-    round_trip_distance: float = 400.0
-    table1: bool = True
-    benchmark: str = "auto"
-    benchmark_max_n: int = 100_000
-    central: bool = True
-
-    def __post_init__(self):
-        if self.benchmark not in ("auto", "short", "none"):
-            raise ValueError(f"options.benchmark: must be 'auto', 'short' or 'none', got {self.benchmark!r}")
-        for name in ("reference_sample", "jacobian_sample", "visibility_sample", "benchmark_max_n"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"options.{name}: must be an integer >= 1, got {v!r}")
-        if not (isinstance(self.round_trip_distance, (int, float)) and self.round_trip_distance > 0):
-            raise ValueError(f"options.round_trip_distance: must be > 0 mm, got {self.round_trip_distance!r}")
+#: A plain name: letters, digits, '_', '-', '.', starting with a letter or digit (so
+#: never '..', a separator or an absolute path), at most 64 characters.
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 @dataclass(frozen=True)
@@ -84,7 +62,7 @@ def load_suite(name: str) -> Suite:
         name = "quick"
         description = "..."
         thresholds = "thresholds.toml"      # optional; default: thresholds.toml beside it
-        [options]                           # see Options
+        [options]                           # see spherecat.verify.validate.Options
         table1 = false
         [[run]]
         scene = "../scenes/quick.toml"
@@ -121,7 +99,7 @@ def load_suite(name: str) -> Suite:
         scene = (base / entry["scene"]).resolve()
         if not scene.is_file():
             raise ValueError(f"{where}: scene: no such file {scene}")
-        run_name = entry.get("name", scene.stem)
+        run_name = plain_name(entry.get("name", scene.stem), f"{where}: name")
         if run_name in seen:
             raise ValueError(f"{where}: name: {run_name!r} used twice; give each run its own name")
         seen.add(run_name)
@@ -130,4 +108,61 @@ def load_suite(name: str) -> Suite:
             raise ValueError(f"{where}: overrides: must be a table of dotted scene fields")
         limits = parse_limits(entry.get("limits", {}), f"{where}: limits")
         runs.append(SuiteRun(scene, run_name, dict(overrides), limits))
-    return Suite(data.get("name", path.stem), data.get("description", ""), path, thresholds, options, tuple(runs))
+    name = plain_name(data.get("name", path.stem), f"{path}: name")
+    return Suite(name, data.get("description", ""), path, thresholds, options, tuple(runs))
+
+
+def plain_name(name, where: str) -> str:
+    """``name`` when it is a :data:`PLAIN_NAME`; ValueError naming ``where`` otherwise."""
+    if not isinstance(name, str) or not PLAIN_NAME.fullmatch(name):
+        raise ValueError(f"{where}: {name!r} is not a plain name (letters, digits, '_', '-', '.', starting with a "
+                         "letter or digit, at most 64 characters; no path separators)")
+    return name
+
+
+def run_suite(suite: Suite, out_dir, *, projector=None, calibrator=None, baseline=None, rerender=False,
+              progress=True) -> list[RunResult]:
+    """Run every scene of a suite into ``out_dir/<run name>/`` and write
+    ``out_dir/suite.md`` and ``suite.json`` (switched in with the folder's INCOMPLETE
+    marker, :mod:`spherecat.verify.runfolder`). ``baseline``: a folder holding an
+    earlier run of the same suite (``<run name>/metrics.json`` each)."""
+    out_dir = Path(out_dir)
+    base = Path(baseline) if baseline is not None else None
+    if base is not None and not base.is_dir():
+        raise ValueError(f"--baseline {base}: for a suite, give the folder of an earlier run of it")
+    if base is not None:
+        check_complete(base, "--baseline")
+    results = []
+    with RunFolder(out_dir) as incoming:
+        for k, run in enumerate(suite.runs):
+            if progress:
+                print(f"== suite {suite.name}: run {k + 1}/{len(suite.runs)}: {run.name} ({run.scene})",
+                      file=sys.stderr)
+            result = validate_scene(
+                run.scene, out_dir / run.name, overrides=run.overrides, limits=_run_limits(suite, run),
+                tolerances=suite.thresholds.tolerances, options=suite.options, projector=projector,
+                calibrator=calibrator, baseline=None if base is None else base / run.name / "metrics.json",
+                suite=suite.name, rerender=rerender, progress=progress, prefix=f"{run.name} ")
+            results.append(replace(result, name=run.name))
+        _write_suite_report(suite, results, incoming)
+    return results
+
+
+def _run_limits(suite: Suite, run: SuiteRun) -> dict:
+    scene = read_toml(run.scene, "scene")
+    return merge_limits(suite.thresholds.limits, suite.thresholds.scenes.get(str(scene.get("name", run.scene.stem)),
+                                                                             {}), run.limits)
+
+
+def _write_suite_report(suite: Suite, results: list[RunResult], folder: Path) -> None:
+    passed = all(r.passed for r in results)
+    rows = [{"run": r.name, "passed": r.passed, "failed": [c.metric for c in r.checks if c.failed]
+             + [x.metric for x in r.regression or [] if x.failed], "time_s": r.doc["timings_s"]["total"],
+             "report": str(Path(r.name) / "report.html")} for r in results]
+    write_json(folder / "suite.json", {"suite": suite.name, "file": display_path(suite.path), "passed": passed,
+                                       "runs": rows})
+    lines = [f"# spherecat suite {suite.name}: {'PASS' if passed else 'FAIL'}", "", suite.description, "",
+             "| run | result | failed metrics | time (s) | report |", "|---|---|---|---:|---|"]
+    lines += [f"| {r['run']} | {'pass' if r['passed'] else 'FAIL'} | {', '.join(r['failed']) or '-'} "
+              f"| {r['time_s']:.1f} | [{r['report']}]({r['report']}) |" for r in rows]
+    write_bytes(folder / "suite.md", ("\n".join(lines) + "\n").encode("utf-8"))

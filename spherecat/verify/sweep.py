@@ -105,16 +105,17 @@ def run_job(scene_path: str, params: dict, job_dir: str, calibrator: str | None 
     result.json."""
     from spherecat.verify import hooks
     from spherecat.scene.scenefile import load_scene
-    from spherecat.verify.validate import Steps, compare, run_chain
+    from spherecat.verify.metrics import compare_with_truth
+    from spherecat.verify.validate import Steps, run_chain
 
     scene = load_scene(scene_path, overrides=params)
     steps = Steps(3, quiet=True)
     truth, detections, calib, render = run_chain(scene, Path(job_dir) / "renders", hooks.calibrator(calibrator),
                                                  steps, progress=False)
     t0 = time.perf_counter()
-    cmp = compare(truth, detections, calib, hooks.projector())
+    metrics = compare_with_truth(truth, detections, calib, hooks.projector()).metrics()
     steps.times["compare"] = time.perf_counter() - t0
-    return {"params": params, "metrics": cmp.metrics, "timings_s": steps.times, "render": render}
+    return {"params": params, "metrics": metrics, "timings_s": steps.times, "render": render}
 
 
 def load_sweep_file(path: Path) -> tuple[Path, dict, str]:
