@@ -34,8 +34,10 @@ import scipy
 from scipy import stats
 from threadpoolctl import threadpool_limits
 
-from spherecat.io import atomic
 from spherecat.calib import calibrate as cal
+from spherecat.calib.detect import load_detections
+from spherecat.io import atomic
+from spherecat.render.truth import load_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.verify.thresholds import load_thresholds
 
@@ -108,9 +110,6 @@ def table1(rig0, board, observations, *, methods=TABLE1_METHODS, truth=None, rep
 def problem_from_args(args):
     """(rig0, board, observations, truth mirror, description)."""
     if args.dir is not None:
-        from spherecat.calib.detect import load_detections
-        from spherecat.render.truth import load_truth
-
         truth = load_truth(args.dir)
         det = load_detections(args.dir)
         obs = [(v.id, v.corners_px, np.isfinite(v.corners_px).all(axis=-1)) for v in det.views if v.found]
