@@ -24,7 +24,7 @@ _API: dict[str, tuple[str, str]] = {
     "Rig": ("spherecat.model.rig", "Rig"),
     "Projection": ("spherecat.model.rig", "Projection"),
     "Rays": ("spherecat.model.rig", "Rays"),
-    "Pose": ("spherecat.scene.posegen", "Pose"),
+    "Pose": ("spherecat.model.poses", "Pose"),
     "Board": ("spherecat.scene.board", "Board"),
     "load_scene": ("spherecat.scene.scenefile", "load_scene"),
     "render_scene": ("spherecat.render.render", "render_scene"),

@@ -21,7 +21,8 @@ from spherecat.scene.board import Board
 from spherecat.calib.detect import CornerFlag, DetectorSettings, detect_corners, detect_dataset, load_detections
 from spherecat.calib.resection import estimate_pose
 from spherecat.scene.scenefile import load_scene
-from spherecat.scene.posegen import Pose, generate_poses
+from spherecat.model.poses import Pose
+from spherecat.scene.posegen import generate_poses
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 MEAN_PX, MAX_PX = 0.05, 0.2

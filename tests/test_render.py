@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from spherecat.io import atomic
 from spherecat.render import llvm, render, truth
 from spherecat.scene.scenefile import load_scene, scene_from_dict
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose
 
 
 def _scene(**changes):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spherecat.calib.resection import estimate_pose, pose_points_jacobian
+from spherecat.calib.resection import estimate_pose
 from spherecat.scene.scenefile import load_scene
 
 SCENES = sorted((Path(__file__).resolve().parents[1] / "scenes").glob("*.toml"))
@@ -45,22 +45,6 @@ def test_noisy_pixels_give_the_noise_level(paper):
     n = 2 * paper.board.n
     expected = sigma * np.sqrt(2 * (n - 6) / n)
     assert np.sqrt(np.mean(np.square(rms))) == pytest.approx(expected, rel=0.1)
-
-
-def test_pose_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(0)
-    rvec, tvec = rng.normal(size=3), rng.normal(size=3) * 100
-    pts = rng.normal(size=(7, 3)) * 50
-
-    def transform(x):
-        return Rotation.from_rotvec(x[:3]).apply(pts) + x[3:]
-
-    x0 = np.r_[rvec, tvec]
-    points, jac = pose_points_jacobian(rvec, tvec, pts)
-    np.testing.assert_allclose(points, transform(x0), atol=1e-12)
-    h = 1e-6
-    fd = np.stack([(transform(x0 + h * e) - transform(x0 - h * e)) / (2 * h) for e in np.eye(6)], axis=-1)
-    np.testing.assert_allclose(jac, fd, atol=1e-7)
 
 
 def test_mask_and_missing_corners(paper):

@@ -21,7 +21,7 @@ import spherecat as sc
 from spherecat.io import atomic
 from spherecat.render import truth
 from spherecat.scene.scenefile import scene_from_dict
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose
 
 
 @pytest.fixture(scope="module")

@@ -233,7 +233,7 @@ def test_compare_measures_constructed_errors():
     from spherecat.verify import hooks
     from spherecat.scene.scenefile import load_scene
     from spherecat.render.truth import Truth, view_truth
-    from spherecat.scene.posegen import Pose
+    from spherecat.model.poses import Pose
 
     scene = load_scene(REPO / "scenes" / "quick.toml")
     views = tuple(view_truth(scene.rig, scene.board, p, i) for i, p in enumerate(scene.poses))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from spherecat.scene.scenefile import load_scene
-from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
+from spherecat.scene.posegen import PoseGenerationError, generate_poses
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -47,30 +47,6 @@ def _limb(scene):
 def _angle_from_axis(v, c):
     cos = v @ c / (np.linalg.norm(v, axis=-1) * np.linalg.norm(c))
     return np.arccos(np.clip(cos, -1, 1))
-
-
-def test_pose_rotation_and_transform_match_opencv():
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        rvec, tvec = rng.normal(size=3), rng.normal(size=3) * 100
-        pose = Pose(rvec, tvec)
-        R_cv, _ = cv2.Rodrigues(rvec)
-        assert np.allclose(pose.R, R_cv, atol=1e-14)
-        pts = rng.normal(size=(4, 5, 3))
-        assert np.allclose(pose.transform(pts), np.einsum("ij,...j->...i", R_cv, pts) + tvec, atol=1e-12)
-        again = Pose.from_matrix(R_cv, tvec)
-        assert np.allclose(again.R, R_cv, atol=1e-14)
-
-
-@pytest.mark.parametrize("rvec, tvec, name", [([0, 0], [0, 0, 1], "rvec"), ([0, 0, 0], [0, np.nan, 1], "tvec")])
-def test_pose_rejects_bad_vectors(rvec, tvec, name):
-    with pytest.raises(ValueError, match=f"^{name}:"):
-        Pose(rvec, tvec)
-
-
-def test_pose_transform_rejects_bad_shape():
-    with pytest.raises(ValueError, match="^points:"):
-        Pose([0, 0, 0], [0, 0, 0]).transform(np.zeros((4, 2)))
 
 
 def test_every_corner_is_visible_by_independent_geometry(scene):

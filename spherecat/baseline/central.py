@@ -59,7 +59,8 @@ Retries (:func:`calibrate_central`): centre bootstrap, then tangential distortio
 fixed, then the image centre, then the inner half of the views. If no omnidir attempt
 succeeds the same model (skew fixed at 0) is fitted with
 ``scipy.optimize.least_squares`` (``solver="scipy"`` asks for it directly), started from
-a focal-length scan at ``xi = 1`` with per-view poses from ``cv2.solvePnP``; residuals
+a focal-length scan at ``xi = 1`` with per-view poses from the stereographic rays
+(:func:`spherecat.model.poses.pose_from_rays`); residuals
 and the Jacobian come from ``cv2.omnidir.projectPoints``, so both solvers fit the
 identical model. Every result says which solver produced it and lists the attempts.
 
@@ -105,13 +106,12 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 import spherecat as sc
 from spherecat.report import figures
 from spherecat.io.atomic import write_bytes
 from spherecat.render.truth import Truth, load_truth
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose, pose_from_rays, transform
 
 #: omnidir flags by name (the order of :attr:`Attempt.flags`).
 FLAG_NAMES = {
@@ -191,8 +191,7 @@ def _board_to_model(points_board):
 
 
 def _project_posed(points_board, rvec, tvec, K, xi, dist):
-    R = Rotation.from_rotvec(rvec).as_matrix()
-    return project_unified(_board_to_model(points_board) @ R.T + tvec, K, xi, dist)
+    return project_unified(transform(rvec, tvec, _board_to_model(points_board)), K, xi, dist)
 
 
 @dataclass(frozen=True)
@@ -480,21 +479,10 @@ def _stereographic_rays(pixels, gamma, center):
 
 
 def _pose_from_rays(points_board, rays):
-    """Pose of the z-negated board that points along unit ``rays``, by cv2.solvePnP."""
-    mean = rays.mean(axis=0)
-    if np.linalg.norm(mean) < 1e-6:
-        return None
-    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [mean / np.linalg.norm(mean)])
-    local = rot.apply(rays)
-    if np.any(local[:, 2] < 0.05):
-        return None
-    normalized = local[:, :2] / local[:, 2:]
-    ok, rvec, tvec = cv2.solvePnP(_board_to_model(points_board), normalized.reshape(-1, 1, 2), np.eye(3), None,
-                                  flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
-        return None
-    R = rot.inv().as_matrix() @ Rotation.from_rotvec(np.ravel(rvec)).as_matrix()
-    return Rotation.from_matrix(R).as_rotvec(), rot.inv().apply(np.ravel(tvec))
+    """(rvec, tvec) of the z-negated board that points along unit ``rays`` from the
+    origin (the unified model's single viewpoint), or None."""
+    pose = pose_from_rays(_board_to_model(points_board), np.zeros_like(rays), rays)
+    return None if pose is None else (pose.rvec.copy(), pose.tvec.copy())
 
 
 def _fit_scipy(board, obs, found, views, size, center):

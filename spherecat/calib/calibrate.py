@@ -77,8 +77,8 @@ from threadpoolctl import threadpool_limits
 import spherecat as sc
 from spherecat.io import atomic
 from spherecat.model.camera import INTRINSICS
-from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
-from spherecat.scene.posegen import Pose
+from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose
+from spherecat.model.poses import Pose, transform
 
 #: status -> meaning. ``success`` is True only for "converged".
 STATUSES = {
@@ -333,9 +333,10 @@ class CalibrationProblem:
         points = np.empty((m, 3))
         d_pose = np.empty((m, 3, 6)) if jacobian else None
         for v, sel in enumerate(self._select):
-            points[sel], d = pose_points_jacobian(poses[v, :3], poses[v, 3:], self.points[sel])
             if jacobian:
-                d_pose[sel] = d
+                points[sel], d_pose[sel] = transform(poses[v, :3], poses[v, 3:], self.points[sel], jacobian=True)
+            else:
+                points[sel] = transform(poses[v, :3], poses[v, 3:], self.points[sel])
         proj = rig.project(points, jacobian=jacobian)
         visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.isfinite(proj.pixels).all(axis=-1)
         res = np.where(visible[:, None], proj.pixels - self.pixels, INVALID_RESIDUAL_PX).ravel()

@@ -92,7 +92,7 @@ from spherecat.io import atomic
 from spherecat.scene.board import Board
 from spherecat.calib.resection import estimate_pose
 from spherecat.calib.saddle import SaddleStatus, refine_saddle
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose
 
 #: Parity of a + b for the dark checker squares (a, b): 0 makes the square next to the
 #: board origin, between inner corners (0, 0) and (1, 1), dark, and so the four outer

@@ -6,17 +6,11 @@ view, with the rig (camera and mirror) held fixed.
 
 Method, in three stages:
 
-1. *Linear, central approximation.* Each usable corner is back-projected (``rig.
-   backproject``) to a ray with origin ``o_k`` on the mirror and unit direction ``d_k``.
-   A board corner ``P_k = (X_k, Y_k, 0)`` lies on its ray when
-   ``(I - d_k d_k^T) (r1 X_k + r2 Y_k + t - o_k) = 0``: linear in the 9 unknowns
-   ``(r1, r2, t)``. The rays of one view all leave a small patch of the mirror, so they
-   nearly meet in a point and the inhomogeneous part of that system is weak. We move
-   the origin to the point ``v`` closest to all rays, drop the (small) remaining
-   offsets ``o_k - v``, solve the homogeneous system by SVD, fix its scale and sign from
-   ``|r1| = |r2| = 1`` and "the board lies in front along the rays", and take the
-   nearest rotation. The translation is then re-solved with the full non-central
-   equation, which is linear and well conditioned in ``t`` alone.
+1. *Linear.* Each usable corner is back-projected (``rig.backproject``) to a ray with
+   origin ``o_k`` on the mirror and unit direction ``d_k``;
+   :func:`spherecat.model.poses.pose_from_rays` solves the board corners onto those
+   rays linearly (a central approximation about the point closest to all rays, then
+   the non-central translation).
 2. *Object space.* Least squares on the angle-weighted distance of each corner from
    its ray: smooth and defined for every pose, so it cannot get stuck on corners that
    the forward projection cannot see.
@@ -32,13 +26,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 import spherecat as sc
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose, pose_from_rays, transform
 
 #: Residual (px, per coordinate) given to the least-squares solvers for a corner whose
 #: forward projection does not exist at the trial parameters (hidden, inside the
@@ -71,25 +63,6 @@ class PoseEstimate:
     ok: bool
     message: str
     n_used: int = 0
-
-
-def pose_points_jacobian(rvec, tvec, points_board):
-    """Board points in the camera frame and their Jacobian w.r.t. the pose.
-
-    rvec, tvec: (3,) Rodrigues vector (rad) and translation (mm), board -> camera.
-    points_board: (N, 3) mm.
-    Returns points_cam (N, 3) and d_points_cam / d(rvec, tvec) as (N, 3, 6).
-    d(R P)/d rvec comes from OpenCV's Rodrigues Jacobian.
-    """
-    R, dR = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-    # cv2 returns dR as (3, 9): row i is d vec(R) / d rvec_i, vec() row-major.
-    dR = dR.reshape(3, 3, 3)
-    P = np.asarray(points_board, dtype=np.float64)
-    points = P @ R.T + np.asarray(tvec, dtype=np.float64)
-    jac = np.empty(P.shape[:-1] + (3, 6))
-    jac[..., :3] = np.einsum("iab,nb->nai", dR, P)
-    jac[..., 3:] = np.eye(3)
-    return points, jac
 
 
 def project_residuals(rig, points_cam, pixels, jacobian=False):
@@ -125,38 +98,19 @@ def check_corners(board, pixels, mask, name=""):
     return pixels, use
 
 
-def _linear_pose(P, origins, directions):
-    """Stage 1: central-approximation homogeneous solve, then the non-central t."""
-    proj = np.eye(3) - directions[:, :, None] * directions[:, None, :]  # (n, 3, 3)
-    # Point closest to all rays: sum_k A_k v = sum_k A_k o_k.
-    v = np.linalg.lstsq(proj.sum(axis=0), np.einsum("nab,nb->a", proj, origins), rcond=None)[0]
-    blocks = np.concatenate([proj * P[:, 0, None, None], proj * P[:, 1, None, None], proj], axis=2)
-    h = np.linalg.svd(blocks.reshape(-1, 9), full_matrices=False)[2][-1]
-    h *= 2.0 / (np.linalg.norm(h[:3]) + np.linalg.norm(h[3:6]))
-    X = np.outer(P[:, 0], h[:3]) + np.outer(P[:, 1], h[3:6]) + h[6:]
-    if np.einsum("na,na->", directions, X - (origins - v)) < 0:
-        h = -h
-    r1, r2 = h[:3], h[3:6]
-    rot = Rotation.from_matrix(np.column_stack([r1, r2, np.cross(r1, r2)]))
-    R = rot.as_matrix()
-    rhs = np.einsum("nab,nb->a", proj, origins - P @ R.T)
-    t = np.linalg.lstsq(proj.sum(axis=0), rhs, rcond=None)[0]
-    return rot.as_rotvec(), t
-
-
 def _refine_object_space(x0, P, origins, directions):
     """Stage 2: angle-weighted point-to-ray distances, 3 residuals per corner."""
     proj = np.eye(3) - directions[:, :, None] * directions[:, None, :]
-    points0, _ = pose_points_jacobian(x0[:3], x0[3:], P)
+    points0 = transform(x0[:3], x0[3:], P)
     depth = np.einsum("na,na->n", directions, points0 - origins)
     weight = 1.0 / np.maximum(depth, 1e-3 * np.abs(depth).max() + 1e-9)
 
     def fun(x):
-        pts, _ = pose_points_jacobian(x[:3], x[3:], P)
+        pts = transform(x[:3], x[3:], P)
         return (weight[:, None] * np.einsum("nab,nb->na", proj, pts - origins)).ravel()
 
     def jac(x):
-        _, d = pose_points_jacobian(x[:3], x[3:], P)
+        _, d = transform(x[:3], x[3:], P, jacobian=True)
         return (weight[:, None, None] * np.einsum("nab,nbk->nak", proj, d)).reshape(-1, 6)
 
     return least_squares(fun, x0, jac=jac, method="lm").x
@@ -166,11 +120,11 @@ def _refine_image_space(rig, x0, P, pixels):
     """Stage 3: FP reprojection error (px), analytic Jacobian."""
 
     def fun(x):
-        pts, _ = pose_points_jacobian(x[:3], x[3:], P)
+        pts = transform(x[:3], x[3:], P)
         return project_residuals(rig, pts, pixels)[0].ravel()
 
     def jac(x):
-        pts, d = pose_points_jacobian(x[:3], x[3:], P)
+        pts, d = transform(x[:3], x[3:], P, jacobian=True)
         d_points = project_residuals(rig, pts, pixels, jacobian=True)[2]
         return np.einsum("nab,nbk->nak", d_points, d).reshape(-1, 6)
 
@@ -204,8 +158,10 @@ def estimate_pose(rig, board, pixels, mask=None) -> PoseEstimate:
     P = board.points[idx]
     origins, directions = rays.origin[hit], rays.direction[hit]
 
-    rvec, tvec = _linear_pose(P, origins, directions)
-    x = _refine_object_space(np.r_[rvec, tvec], P, origins, directions)
+    start = pose_from_rays(P, origins, directions)
+    if start is None:
+        return _failure(board, f"the {idx.size} corners' rays give no linear pose", idx.size)
+    x = _refine_object_space(np.r_[start.rvec, start.tvec], P, origins, directions)
     sol = _refine_image_space(rig, x, P, pixels[idx])
     pose = Pose(sol.x[:3], sol.x[3:])
 

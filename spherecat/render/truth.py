@@ -40,7 +40,7 @@ import numpy as np
 import spherecat as sc
 from spherecat.io import atomic
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"

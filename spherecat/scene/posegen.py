@@ -1,8 +1,8 @@
-"""Board poses, and the seeded generator that places boards around the mirror.
+"""The seeded generator that places boards around the mirror.
 
-A :class:`Pose` maps board coordinates to camera coordinates, ``X = R P + t``, with
-``R`` given as a Rodrigues vector ``rvec`` and ``t`` as ``tvec`` in millimetres (OpenCV's
-convention). The board frame is :mod:`spherecat.scene.board`'s; its printed face is the -z
+A board pose (:class:`spherecat.model.poses.Pose`) maps board coordinates to camera
+coordinates, ``X = R P + t``, with ``R`` given as a Rodrigues vector ``rvec`` and ``t``
+as ``tvec`` in millimetres (OpenCV's convention). The board frame is :mod:`spherecat.scene.board`'s; its printed face is the -z
 side, so for a board seen in the mirror ``R[:, 2]`` points away from the mirror.
 
 How :func:`generate_poses` works
@@ -70,14 +70,12 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
-from functools import cached_property
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 import spherecat as sc
+from spherecat.model.poses import Pose, matrix, rotvec
 from spherecat.scene.board import Board
 
 #: Radial fractions (of the limb angle) of the target rays.
@@ -102,96 +100,6 @@ class PoseGenerationError(ValueError):
     """No pose meeting every constraint was found for a view within the attempt budget."""
 
 
-@dataclass(frozen=True, eq=False)
-class Pose:
-    """A board pose: Rodrigues ``rvec`` (rad) and ``tvec`` (mm), board -> camera.
-
-    Raises ValueError naming the argument when either is not 3 finite numbers.
-    """
-
-    rvec: np.ndarray
-    tvec: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name in ("rvec", "tvec"):
-            value = np.array(getattr(self, name), dtype=np.float64)
-            if value.shape != (3,) or not np.all(np.isfinite(value)):
-                raise ValueError(f"{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
-            value.setflags(write=False)
-            object.__setattr__(self, name, value)
-
-    @classmethod
-    def from_matrix(cls, R: Any, t: Any) -> Pose:
-        """The pose with rotation matrix ``R`` (3, 3) and translation ``t`` (3,), mm."""
-        R = np.asarray(R, dtype=np.float64)
-        if R.shape != (3, 3):
-            raise ValueError(f"R: expected shape (3, 3), got {R.shape}")
-        return cls(Rotation.from_matrix(R).as_rotvec(), t)
-
-    @cached_property
-    def R(self) -> np.ndarray:
-        """(3, 3) rotation matrix, board -> camera."""
-        R = Rotation.from_rotvec(self.rvec.copy()).as_matrix()
-        R.setflags(write=False)
-        return R
-
-    def transform(self, points: Any) -> np.ndarray:
-        """Board-frame points (..., 3) -> camera-frame points (..., 3), mm."""
-        points = np.asarray(points, dtype=np.float64)
-        if points.ndim == 0 or points.shape[-1] != 3:
-            raise ValueError(f"points: expected shape (..., 3), got {points.shape}")
-        return points @ self.R.T + self.tvec
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, Pose):
-            return NotImplemented
-        return bool(np.array_equal(self.rvec, other.rvec) and np.array_equal(self.tvec, other.tvec))
-
-    def __hash__(self) -> int:
-        return hash((self.rvec.tobytes(), self.tvec.tobytes()))
-
-    def __repr__(self) -> str:
-        return f"Pose(rvec={self.rvec.tolist()}, tvec={self.tvec.tolist()})"
-
-
-@dataclass(frozen=True)
-class PoseMetrics:
-    """Per-pose measurements, arrays of shape (n_poses,), for checks and reports.
-
-    - visible: every inner corner and checker-boundary point is VISIBLE;
-    - in_image: all of them image at least ``IMAGE_MARGIN_PX`` inside the image;
-    - max_radial: largest radial fraction (angle from the mirror axis over the limb
-      angle) of the inner corners' reflection points;
-    - min_edge_px: shortest imaged side between adjacent inner corners, px (NaN where
-      a corner is not visible);
-    - faces_mirror: the printed face looks at every reflection point;
-    - cone_gap_deg: angular distance of the board outline from the mirror axis minus
-      the limb angle of the mirror widened by ``MIRROR_CLEARANCE_MM`` (> 0: the board
-      is clear of the camera's view of the mirror);
-    - camera_distance: distance of the board outline from the camera centre, mm;
-    - canonical: R[1, 1];
-    - distance: board centre to its own reflection point, mm (NaN if not visible);
-    - tilt_deg: angle between the board normal R[:, 2] and the reflected ray that
-      reaches the board centre, degrees;
-    - azimuth_deg: azimuth of the centre's reflection point around the mirror axis,
-      in [0, 360), from image right towards image down;
-    - radial: radial fraction of the centre's reflection point.
-    """
-
-    visible: np.ndarray
-    in_image: np.ndarray
-    max_radial: np.ndarray
-    min_edge_px: np.ndarray
-    faces_mirror: np.ndarray
-    cone_gap_deg: np.ndarray
-    camera_distance: np.ndarray
-    canonical: np.ndarray
-    distance: np.ndarray
-    tilt_deg: np.ndarray
-    azimuth_deg: np.ndarray
-    radial: np.ndarray
-
-
 class _MirrorFrame:
     """The mirror's axis ĉ, limb angle and an azimuth basis (e1, e2) perpendicular to ĉ."""
 
@@ -211,9 +119,6 @@ class _MirrorFrame:
         """Angle (rad) between directions (..., 3) and the axis."""
         cross = np.linalg.norm(np.cross(directions, self.axis), axis=-1)
         return np.arctan2(cross, directions @ self.axis)
-
-    def azimuth(self, directions: np.ndarray) -> np.ndarray:
-        return np.arctan2(directions @ self.e2, directions @ self.e1) % (2 * np.pi)
 
     def ray(self, radial: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
         """Unit viewing directions (..., 3) at radial fraction and azimuth (rad)."""
@@ -277,19 +182,31 @@ def _point_polygon_distance(R: np.ndarray, t: np.ndarray, rect: np.ndarray) -> n
 
 
 def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-    """Constraint measurements for poses (R (B, 3, 3), t (B, 3)); see PoseMetrics."""
+    """Constraint measurements for poses (R (B, 3, 3), t (B, 3)), arrays (B,):
+
+    - visible: every inner corner and checker-boundary point is VISIBLE;
+    - in_image: all of them image at least ``IMAGE_MARGIN_PX`` inside the image;
+    - max_radial: largest radial fraction (angle from the mirror axis over the limb
+      angle) of the inner corners' reflection points;
+    - min_edge_px: shortest imaged side between adjacent inner corners, px (NaN where
+      a corner is not visible);
+    - faces_mirror: the printed face looks at every reflection point;
+    - cone_gap_deg: angular distance of the board outline from the mirror axis minus
+      the limb angle of the mirror widened by ``MIRROR_CLEARANCE_MM`` (> 0: the board
+      is clear of the camera's view of the mirror);
+    - camera_distance: distance of the board outline from the camera centre, mm;
+    - canonical: R[1, 1].
+    """
     frame = _MirrorFrame(rig.mirror)
     camera = rig.camera
-    board_pts = np.concatenate([board.points, board.checker_boundary, board.center[None]])
+    board_pts = np.concatenate([board.points, board.checker_boundary])
     n = board.n
     pts = np.einsum("bij,nj->bni", R, board_pts) + t[:, None, :]
     proj = rig.project(pts)
     status = np.asarray(proj.status)
     pixels = np.asarray(proj.pixels)
     refl = np.asarray(proj.reflection)
-    visible_pt = status == int(sc.Status.VISIBLE)
-    pattern = slice(0, -1)
-    visible = np.all(visible_pt[:, pattern], axis=-1)
+    visible = np.all(status == int(sc.Status.VISIBLE), axis=-1)
 
     width, height = camera.size
     u, v = pixels[..., 0], pixels[..., 1]
@@ -298,7 +215,7 @@ def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, 
             (u >= -0.5 + IMAGE_MARGIN_PX) & (u <= width - 0.5 - IMAGE_MARGIN_PX)
             & (v >= -0.5 + IMAGE_MARGIN_PX) & (v <= height - 0.5 - IMAGE_MARGIN_PX)
         )
-    in_image = np.all(inside[:, pattern], axis=-1)
+    in_image = np.all(inside, axis=-1)
 
     radial_pt = frame.angle(refl) / frame.limb
     max_radial = np.max(radial_pt[:, :n], axis=-1)
@@ -309,17 +226,11 @@ def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, 
     normal = R[..., :, 2]
     with np.errstate(invalid="ignore"):
         facing = np.einsum("bni,bi->bn", refl - pts, -normal) > 0
-    faces = np.all(facing[:, pattern], axis=-1)
+    faces = np.all(facing, axis=-1)
 
     outline = np.einsum("bij,nj->bni", R, board.outline) + t[:, None, :]
     cone_gap = _cone_gap(frame, outline, R, t, board.outline) - frame.limb_clear
     cam_dist = _point_polygon_distance(R, t, board.outline)
-
-    centre, centre_refl = pts[:, -1], refl[:, -1]
-    ray = centre - centre_refl
-    distance = np.linalg.norm(ray, axis=-1)
-    with np.errstate(invalid="ignore"):
-        cos_tilt = np.einsum("bi,bi->b", ray, normal) / distance
     return {
         "visible": visible,
         "in_image": in_image,
@@ -329,20 +240,7 @@ def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, 
         "cone_gap_deg": np.degrees(cone_gap),
         "camera_distance": cam_dist,
         "canonical": R[:, 1, 1],
-        "distance": distance,
-        "tilt_deg": np.degrees(np.arccos(np.clip(cos_tilt, -1.0, 1.0))),
-        "azimuth_deg": np.degrees(frame.azimuth(centre_refl)),
-        "radial": radial_pt[:, -1],
     }
-
-
-def pose_metrics(rig: Any, board: Board, poses: list[Pose] | tuple[Pose, ...]) -> PoseMetrics:
-    """Measure the generator's constraints and the diversity figures of ``poses``."""
-    if not poses:
-        raise ValueError("poses: expected at least one pose")
-    R = np.stack([p.R for p in poses])
-    t = np.stack([p.tvec for p in poses])
-    return PoseMetrics(**_metrics(rig, board, R, t))
 
 
 def _failures(m: dict[str, np.ndarray], max_radial: float, min_edge_px: float) -> dict[str, np.ndarray]:
@@ -397,8 +295,8 @@ def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Gene
     R = np.stack([x, y, z], axis=-1)
     # Round-trip through the Rodrigues vector, so the checked pose is the stored one.
     finite = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(S), axis=1)
-    rvec = Rotation.from_matrix(np.where(finite[:, None, None], R, np.eye(3))).as_rotvec()
-    R = np.where(finite[:, None, None], Rotation.from_rotvec(rvec).as_matrix(), np.nan)
+    rvec = rotvec(np.where(finite[:, None, None], R, np.eye(3)))
+    R = np.where(finite[:, None, None], matrix(rvec), np.nan)
     t = S + dist[:, None] * P - R @ board.center
     return rvec, R, t
 

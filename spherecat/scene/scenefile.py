@@ -72,7 +72,8 @@ import numpy as np
 
 import spherecat as sc
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
+from spherecat.model.poses import Pose
+from spherecat.scene.posegen import PoseGenerationError, generate_poses
 
 
 class SceneError(ValueError):

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spherecat.model.poses import rotation_error
 from spherecat.verify import modelcheck
 from spherecat.verify.suite import Options, Suite, load_suite
 from spherecat.verify.thresholds import check_limits, checks_table, format_value, load_thresholds, merge_limits, read_toml
@@ -102,8 +103,6 @@ def compare(truth, detections: dict, calib, projector) -> Comparison:
     :mod:`spherecat.verify.hooks` for the fields used); projector: a hooks.Projector, used to
     re-project the board corners with the calibrated mirror and poses.
     """
-    from scipy.spatial.transform import Rotation
-
     nan = float("nan")
     board_points = truth.board.points
     metrics: dict[str, float] = {}
@@ -148,8 +147,7 @@ def compare(truth, detections: dict, calib, projector) -> Comparison:
                 r = det_list[-1][use] - rep[use]
                 res_all.append(r)
                 row["reproj_mean_px"] = float(np.linalg.norm(r, axis=1).mean()) if len(r) else None
-            rot = Rotation.from_matrix(pose.R @ v.pose.R.T).magnitude()
-            row["rot_err_deg"] = float(np.degrees(rot))
+            row["rot_err_deg"] = float(np.degrees(rotation_error(pose.R, v.pose.R)))
             row["trans_err_mm"] = float(np.linalg.norm(pose.tvec - v.tvec))
             rot_err.append(row["rot_err_deg"])
             trans_err.append(row["trans_err_mm"])
