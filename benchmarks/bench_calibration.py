@@ -36,6 +36,7 @@ from threadpoolctl import threadpool_limits
 
 from spherecat.io import atomic
 from spherecat.calib import calibrate as cal
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.scene.scenefile import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +61,7 @@ def problem_from_args(args):
         rig0 = truth.rig.with_mirror(cal.perturbed_mirror(truth.mirror, args.seed))
         return rig0, truth.board, obs, truth.mirror, f"detections of {args.dir}"
     scene = load_scene(args.scene)
-    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=args.sigma, seed=args.seed)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=args.sigma, seed=args.seed)
     rig0 = scene.rig.with_mirror(cal.perturbed_mirror(scene.mirror, args.seed))
     return rig0, scene.board, obs, scene.mirror, f"{scene.name} scene, synthetic detections, sigma {args.sigma} px"
 
@@ -182,7 +183,7 @@ def accuracy(seed):
     for path in sorted((ROOT / "scenes").glob("*.toml")):
         scene = load_scene(path)
         sigma = 0.1
-        obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=seed)
+        obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=seed)
         res = cal.calibrate(scene.rig.with_mirror(cal.perturbed_mirror(scene.mirror, seed)), scene.board, obs)
         row = {"scene": scene.name, "n_views": res.n_views, "n_points": res.n_points, "status": res.status,
                "sigma_px": res.sigma_px, "corr_radius_center_distance": res.correlation_radius_center_distance,

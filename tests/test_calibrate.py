@@ -13,6 +13,7 @@ import spherecat as sc
 from spherecat.calib import calibrate as cal
 from spherecat.calib.detect import FORMAT as DETECTIONS_FORMAT
 from spherecat.scene.scenefile import load_scene
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.render.truth import view_truth, write_truth
 
 SCENES_DIR = Path(__file__).resolve().parents[1] / "scenes"
@@ -42,7 +43,7 @@ def test_perturbed_start_stays_in_its_box(paper):
 
 
 def test_noise_free_detections_recover_the_truth(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses)
     res = cal.calibrate(start_rig(paper, 3), paper.board, obs)
     assert res.status == "converged" and res.success, res.message
     assert abs(res.mirror.radius - paper.mirror.radius) < 1e-6
@@ -57,7 +58,7 @@ def test_noise_free_detections_recover_the_truth(paper):
 
 def test_intrinsics_refinement_recovers_perturbed_intrinsics():
     scene = load_scene(SCENES_DIR / "offaxis.toml")  # distorted, off-axis mirror
-    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses)
     vec = scene.camera.intrinsics.copy()
     vec[:4] += [2.0, -1.5, 1.0, -0.5]
     rig0 = sc.Rig(sc.Camera.from_intrinsics(vec, scene.camera.size), cal.perturbed_mirror(scene.mirror, 1))
@@ -74,7 +75,7 @@ def test_intrinsics_refinement_recovers_perturbed_intrinsics():
 def test_converges_from_perturbed_starts_on_every_scene(path):
     scene = load_scene(path)
     sigma = 0.05
-    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=11)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=11)
     optima = []
     for seed in (0, 1):
         res = cal.calibrate(start_rig(scene, seed), scene.board, obs)
@@ -93,7 +94,7 @@ def test_reported_sigma_is_consistent_with_the_errors(quick):
     sigma, seeds = 0.05, range(30)
     d2, z, radius, distance, corr, std_distance = [], [], [], [], [], []
     for seed in seeds:
-        obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=sigma, seed=1000 + seed)
+        obs = synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=sigma, seed=1000 + seed)
         res = cal.calibrate(start_rig(quick, seed), quick.board, obs)
         assert res.success, res.message
         err = res.mirror.params - quick.mirror.params
@@ -121,7 +122,7 @@ def test_reported_sigma_is_consistent_with_the_errors(quick):
 
 def test_sparse_jacobian_matches_finite_differences(paper):
     board = paper.board
-    obs = cal.synthetic_observations(paper.rig, board, paper.poses[:3], sigma_px=0.2, seed=1)
+    obs = synthetic_observations(paper.rig, board, paper.poses[:3], sigma_px=0.2, seed=1)
     views = cal.check_observations(board, obs)
     problem = cal.CalibrationProblem(paper.rig, board, views, intrinsics=(0, 1, 2, 3, 4, 5, 6, 7, 8, 9))
     rng = np.random.default_rng(2)
@@ -147,7 +148,7 @@ def test_sparse_jacobian_matches_finite_differences(paper):
 
 
 def test_table1_rows_reach_the_same_optimum(quick):
-    obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
+    obs = synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
     methods = cal.TABLE1_METHODS[:2]
     rows = cal.table1(start_rig(quick, 0), quick.board, obs, methods=methods, truth=quick.mirror)
     assert [r["method"] for r in rows] == [m[0] for m in methods]
@@ -174,7 +175,7 @@ def test_no_detections(paper):
 
 
 def test_too_few_views(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:1], sigma_px=0.1)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:1], sigma_px=0.1)
     res = cal.calibrate(start_rig(paper, 0), paper.board, obs)
     assert res.status == "too_few_views" and not res.success
     assert "need >= 2" in res.message
@@ -183,7 +184,7 @@ def test_too_few_views(paper):
 def test_diverging_start_reports_the_bound(paper):
     # 60 mm off in depth, outside the default +-25 mm centre box around the start:
     # the optimum cannot be reached.
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses, sigma_px=0.05, seed=2)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses, sigma_px=0.05, seed=2)
     far = sc.SphericalMirror(paper.mirror.center + [0.0, 0.0, 60.0], paper.mirror.radius)
     res = cal.calibrate(paper.rig.with_mirror(far), paper.board, obs)
     assert res.status == "at_bound" and not res.success
@@ -193,14 +194,14 @@ def test_diverging_start_reports_the_bound(paper):
 def test_a_start_that_misses_the_corners_fails_initialisation(paper):
     # A 10 mm sphere images as a small disc: the corners' rays miss it.
     small = sc.SphericalMirror(paper.mirror.center, 10.0)
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:4], sigma_px=0.05)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:4], sigma_px=0.05)
     res = cal.calibrate(paper.rig.with_mirror(small), paper.board, obs)
     assert res.status == "init_failed" and not res.success
     assert len(res.skipped) >= 3 and all("initial pose failed" in r for _, r in res.skipped)
 
 
 def test_bad_input_raises_value_error_naming_it(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:2])
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:2])
     with pytest.raises(ValueError, match=r"observations\[0\].*pixels"):
         cal.calibrate(start_rig(paper, 0), paper.board, [("v", np.zeros((3, 2)), None)])
     with pytest.raises(ValueError, match="jacobian"):

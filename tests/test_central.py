@@ -17,6 +17,7 @@ import spherecat as sc
 from spherecat.calib import calibrate as sphere_calibration
 from spherecat.baseline import central
 from spherecat.scene.scenefile import load_scene
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.render.truth import Truth, view_truth, write_truth
 
 SIGMA_PX = 0.05
@@ -24,15 +25,7 @@ SCENE = "scenes/paper.toml"
 
 
 def _detections(rig, board, poses, sigma, seed):
-    rng = np.random.default_rng(seed)
-    out = []
-    for pose in poses:
-        proj = rig.project(pose.transform(board.points))
-        seen = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool)
-        px = proj.pixels + rng.normal(0.0, sigma, proj.pixels.shape)
-        px[~seen] = np.nan
-        out.append(px)
-    return np.array(out)
+    return np.array([px for _, px, _ in synthetic_observations(rig, board, poses, sigma, seed)])
 
 
 def _detections_json(ids, pixels):

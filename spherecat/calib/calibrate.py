@@ -187,25 +187,6 @@ def perturbed_mirror(mirror, seed, center_mm=PERTURB_CENTER_MM, radius_frac=PERT
     return sc.SphericalMirror(mirror.center + dc, mirror.radius * (1.0 + dr))
 
 
-def synthetic_observations(rig, board, poses, sigma_px=0.0, seed=0, ids=None):
-    """Detections simulated from the model: the FP of each posed board plus N(0, sigma_px^2)
-    noise on each pixel coordinate. Corners not visible or outside the image are masked.
-
-    poses: sequence of Pose; ids default to "view_000", "view_001", ...
-    Returns [(id, pixels (N, 2) NaN where masked, mask (N,))], the input of :func:`calibrate`.
-    """
-    rng = np.random.default_rng(seed)
-    ids = [f"view_{i:03d}" for i in range(len(poses))] if ids is None else list(ids)
-    out = []
-    for view_id, pose in zip(ids, poses):
-        proj = rig.project(pose.transform(board.points))
-        mask = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool)
-        pixels = proj.pixels + rng.normal(0.0, sigma_px, proj.pixels.shape)
-        pixels[~mask] = np.nan
-        out.append((view_id, pixels, mask))
-    return out
-
-
 def check_observations(board, observations):
     """[(id, pixels, mask)] -> [(id (str), pixels (N, 2) float, usable (N,) bool)].
 
