@@ -10,6 +10,7 @@ import pytest
 from scipy import stats
 
 import spherecat as sc
+from numdiff import central_difference
 from spherecat.calib import calibrate as cal
 from spherecat.calib.detect import FORMAT as DETECTIONS_FORMAT
 from spherecat.scene.scenefile import load_scene
@@ -133,14 +134,10 @@ def test_sparse_jacobian_matches_finite_differences(paper):
     assert visible.all()
     assert jac.format == "csr" and jac.shape == (2 * board.n * 3, 4 + 18 + 10)
     assert jac.nnz == 2 * board.n * 3 * (10 + 10)
-    fd = np.empty(jac.shape)
-    for j in range(x.size):
-        # The pixels are linear in each intrinsic, so a large step there has no
-        # truncation error and keeps round-off small for the tiny k2, k3 columns.
-        h = 1e-6 * max(1.0, abs(x[j])) if j < 22 else 1e-2
-        step = np.zeros_like(x)
-        step[j] = h
-        fd[:, j] = (problem.fun(x + step) - problem.fun(x - step)) / (2 * h)
+    # The pixels are linear in each intrinsic, so a large step there has no truncation
+    # error and keeps round-off small for the tiny k2, k3 columns.
+    steps = np.where(np.arange(x.size) < 22, 1e-6 * np.maximum(1.0, np.abs(x)), 1e-2)
+    fd = central_difference(problem.fun, x, steps)
     dense = jac.toarray()
     scale = np.abs(fd).max(axis=0) + 1e-12
     assert np.max(np.abs(dense - fd) / scale) < 1e-6
@@ -282,3 +279,53 @@ def test_unreadable_dataset_exits_2(tmp_path, capsys):
     cal.add_arguments(parser)
     assert cal.run(parser.parse_args([str(tmp_path)])) == 2
     assert "truth.json" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- outliers
+
+#: The issue's set-up: quick.toml with 6 views 40-120 mm from the mirror, where one bad
+#: corner moved the radius by up to 13 sigma. Noise: the 0.063 px per coordinate that the
+#: clean fit of its renders measured (sigma_px, spherecat's detector at 16 spp).
+OUTLIER_SCENE = {"views.count": 6, "views.distance": [40.0, 120.0]}
+DETECTOR_SIGMA_PX = 0.063
+
+
+@pytest.fixture(scope="module")
+def close_boards():
+    scene = load_scene(SCENES_DIR / "quick.toml", overrides=OUTLIER_SCENE)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=DETECTOR_SIGMA_PX, seed=21)
+    clean = cal.calibrate(start_rig(scene, 0), scene.board, obs)
+    assert clean.success and not clean.outliers, clean.message
+    return scene, obs, clean
+
+
+@pytest.mark.parametrize("shift_px", [2.0, 5.0, 10.0, 50.0])
+def test_one_bad_corner_is_rejected_and_leaves_the_mirror_within_one_sigma(close_boards, shift_px):
+    scene, obs, clean = close_boards
+    rng = np.random.default_rng(int(shift_px))
+    std = np.r_[clean.std.center, clean.std.radius]
+    for v in range(len(obs)):
+        k = int(rng.integers(scene.board.n)) if v else 0  # view 0: a corner of the board's edge
+        turn = rng.uniform(0, 2 * np.pi)
+        bad = [(i, px.copy(), m) for i, px, m in obs]
+        bad[v][1][k] += shift_px * np.array([np.cos(turn), np.sin(turn)])
+        res = cal.calibrate(start_rig(scene, 0), scene.board, bad)
+        assert res.success, res.message
+        assert np.all(np.abs(res.mirror.params - clean.mirror.params) < std), (v, k)
+        assert [(i, c) for i, c, _ in res.outliers] == [(obs[v][0], k)]
+        assert res.outliers[0][2] == pytest.approx(shift_px, abs=0.5)
+        assert res.n_points == clean.n_points - 1 and np.isnan(dict(res.residuals_px)[obs[v][0]][k])
+
+
+def test_outliers_are_listed_in_calib_json(close_boards, tmp_path):
+    scene, obs, _ = close_boards
+    bad = [(i, px.copy(), m) for i, px, m in obs]
+    bad[2][1][7, 0] += 10.0
+    res = cal.calibrate(start_rig(scene, 0), scene.board, bad)
+    doc = json.loads(cal.write_calibration(res, tmp_path / "calib.json").read_text())
+    assert [row[:2] for row in doc["outliers"]] == [[obs[2][0], 7]]
+    assert doc["outliers"][0][2] == pytest.approx(10.0, abs=0.5)
+    assert doc["outlier_threshold_px"] == pytest.approx(cal.OUTLIER_K * doc["noise_sigma_px"])
+    # The noise estimate is the detector's, not inflated by the bad corner.
+    assert doc["noise_sigma_px"] == pytest.approx(DETECTOR_SIGMA_PX, rel=0.15)
+    assert "1 corners rejected as outliers" in doc["message"]

@@ -47,6 +47,24 @@ Initialisation, in stages
     corners whatever the start, and reaches the same optimum (measured: the 16 corners
     of the +-10 mm, +-1 % start box on every scene in scenes/ agree to 2e-4 mm). A
     good start needs one fit.
+Outliers
+    One bad corner (a detector slip of 2-50 px) biased the plain fit by up to 13 sigma
+    and still ended "converged" (issue 9, item 12). After the last stage, every corner
+    is tested: sigma is the robust noise estimate (:func:`robust_sigma`, the MAD of the
+    per-coordinate residuals), and a corner whose reprojection distance exceeds
+    ``OUTLIER_K * sigma`` (5.26 sigma: a good corner is rejected with probability 1e-6
+    under Gaussian noise) is flagged. When none is, the stage's fit stands as it is.
+    Otherwise a robust fit (``loss="huber"``, ``f_scale = 1.345 sigma``) on every corner
+    finds the bulk's optimum, then plain fits on the inliers alternate with re-testing
+    every corner (re-admitting those that fit again) until the flagged set stops
+    changing (at most :data:`MAX_REJECTION_ROUNDS`). The last plain fit gives the result
+    and the covariance; the rejected corners are listed in ``outliers`` and calib.json.
+    Each view keeps at least ``MIN_CORNERS`` corners. Measured on the issue's scene
+    (quick.toml, 6 views 40-120 mm away, its renders): a corner moved by 2, 5, 10 or
+    50 px changed the radius by 0.05 mm (0.2 sigma; it is the most influential corner),
+    against 0.59, 1.48, 2.97 and 5.94 mm before. Real detections have heavier tails than
+    Gaussian: on the paper scene's renders the rule rejects the 2 worst of 720 corners
+    (detection errors 0.102 and 0.078 px against a mean of 0.019 px).
 Uncertainty
     ``cov = s^2 (J^T J)^-1`` at the optimum with ``s^2 = 2 cost / (m - n)`` (m residuals,
     n unknowns); the std of every unknown; corr(r, |c|) and the std of derived
@@ -64,6 +82,7 @@ board, and the nominal mirror, used only as the start before perturbation);
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -101,6 +120,21 @@ MIN_CORNERS = 4
 #: At most this many fits: each admits the corners that the previous fit's mirror can
 #: match (see ``_admit``); a start whose mirror image misses some corners needs two.
 MAX_STAGES = 4
+#: The outlier rule (module doc, "Outliers"): under Gaussian noise of std sigma per
+#: coordinate a corner's reprojection distance d has P(d > k sigma) = exp(-k^2 / 2), so
+#: k = sqrt(-2 ln OUTLIER_FALSE_REJECTION) = 5.26 rejects a good corner with probability
+#: 1e-6 (7e-4 of a corner in the paper scene's 720).
+OUTLIER_FALSE_REJECTION = 1e-6
+OUTLIER_K = math.sqrt(-2.0 * math.log(OUTLIER_FALSE_REJECTION))
+#: Huber's constant (95 % asymptotic efficiency on Gaussian residuals): the robust fit's
+#: f_scale is HUBER_K * sigma, so one outlier pulls like a residual of that size.
+HUBER_K = 1.345
+#: Floor of the noise estimate, px: the renderer and model agree to about 1e-3 px (the
+#: spawn-ray bias measured in shared/notes/mitsuba.md), so smaller residual spreads are
+#: numerical and a corner within OUTLIER_K of that is never an outlier (noise-free data).
+MIN_SIGMA_PX = 1e-3
+#: Rejection rounds (plain fit on the inliers, re-test every corner) before stopping.
+MAX_REJECTION_ROUNDS = 5
 CALIB_FILE = "calib.json"
 
 
@@ -136,6 +170,9 @@ class CalibrationResult:
     intrinsics, intrinsics_std: (10,) in the order ``INTRINSICS``, std NaN for those
     held fixed; refined_intrinsics: the names refined.
     initial_mirror: the start. jacobian, tr_solver, jac_sparsity: how the fit was run.
+    outliers: [(id, corner index, reprojection distance px at the optimum)] of the
+    corners rejected by the outlier rule, left out of the final fit and the statistics.
+    noise_sigma_px: the robust (MAD) per-coordinate noise estimate the rule used.
     """
 
     mirror: object | None
@@ -176,6 +213,8 @@ class CalibrationResult:
     tr_solver: str = "exact"
     jac_sparsity: bool | None = None
     rig: object | None = None
+    outliers: list = field(default_factory=list)
+    noise_sigma_px: float = float("nan")
 
 
 def perturbed_mirror(mirror, seed, center_mm=PERTURB_CENTER_MM, radius_frac=PERTURB_RADIUS_FRAC):
@@ -253,12 +292,13 @@ class CalibrationProblem:
     """
 
     def __init__(self, rig0, board, views, intrinsics=()):
-        self.rig0 = rig0
+        self.rig0, self.board = rig0, board
         self.ids = [v[0] for v in views]
         self.intr_idx = np.asarray(intrinsics, dtype=int)
         self.n_views = len(views)
         self.view = np.concatenate([np.full(int(u.sum()), i) for i, (_, _, u) in enumerate(views)])
-        self.points = np.concatenate([board.points[u] for _, _, u in views])
+        self.corner = np.concatenate([np.flatnonzero(u) for _, _, u in views])
+        self.points = board.points[self.corner]
         self.pixels = np.concatenate([px[u] for _, px, u in views])
         self._select = [np.flatnonzero(self.view == v) for v in range(self.n_views)]
         self.n_params = 4 + 6 * self.n_views + self.intr_idx.size
@@ -507,7 +547,8 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
             return _empty_result("too_few_views", f"{m} residuals for {n} unknowns",
                                  skipped=skipped + list(reasons.items()), n_views=len(chosen), **common)
         problem, started, masks_prev = stage, chosen, masks
-        sol = _solve(problem, rig, [poses[v[0]] for v in chosen], lo_m, hi_m, jacobian, jac_sparsity, options, counts)
+        x0 = problem.pack(rig.mirror.params, [poses[v[0]] for v in chosen], rig.camera.intrinsics)
+        sol = _solve(problem, x0, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
         rig = problem.rig_at(sol.x) or rig
         for v, (view_id, _, _) in enumerate(chosen):
             p = sol.x[4 + 6 * v:10 + 6 * v]
@@ -516,6 +557,8 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
     skipped += [(view_id, reasons.get(view_id, "left out")) for view_id, _, _ in views if view_id not in used]
     n_dropped = sum(int((use & ~masks_prev[view_id]).sum()) for view_id, _, use in views if view_id in used)
     common["jac_sparsity"] = bool(jac_sparsity) if jacobian != "analytic" else None
+    problem, sol, started, common["outliers"], common["sigma"] = _reject_outliers(
+        problem, sol, started, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
     return _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx, max_rms_px, n_dropped,
                    counts, common)
 
@@ -560,11 +603,11 @@ def _same_masks(a, b):
     return b is not None and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def _solve(problem, rig, poses, lo_m, hi_m, jacobian, jac_sparsity, options, counts):
-    """One least_squares run of a stage, from ``rig`` and ``poses``; accumulates ``counts``."""
-    x0 = problem.pack(rig.mirror.params, poses, rig.camera.intrinsics)
+def _solve(problem, x0, lo_m, hi_m, jacobian, jac_sparsity, options, counts):
+    """One least_squares run on ``problem`` from ``x0``; accumulates ``counts``."""
     n = problem.n_params
     bounds = (np.r_[lo_m, np.full(n - 4, -np.inf)], np.r_[hi_m, np.full(n - 4, np.inf)])
+    x0 = x0.copy()
     x0[:4] = np.clip(x0[:4], lo_m, hi_m)
     problem.dense = options["tr_solver"] == "exact"
     t = time.perf_counter()
@@ -579,6 +622,74 @@ def _solve(problem, rig, poses, lo_m, hi_m, jacobian, jac_sparsity, options, cou
     counts["calls"] += problem.calls
     counts["stages"] += 1
     return sol
+
+
+def robust_sigma(residuals):
+    """Per-coordinate noise std (px) of residuals (k,) by the median absolute deviation,
+    ``1.4826 median|r - median r|`` (consistent for Gaussian noise; a few outliers do not
+    move it), floored at :data:`MIN_SIGMA_PX`."""
+    r = np.asarray(residuals, dtype=np.float64)
+    if r.size == 0:
+        return MIN_SIGMA_PX
+    return max(MIN_SIGMA_PX, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+
+
+def _outlier_test(problem, x, out):
+    """(distance (m,) px, NaN where not visible; sigma px; flagged (m,) bool) at ``x`` for
+    every corner of ``problem``: sigma from the visible corners not in ``out``, flagged =
+    farther than ``OUTLIER_K * sigma``, at most ``n - MIN_CORNERS`` per view (the worst)."""
+    res, visible, _ = problem.evaluate(x)
+    res = res.reshape(-1, 2)
+    sigma = robust_sigma(res[visible & ~out].ravel())
+    dist = np.where(visible, np.hypot(res[:, 0], res[:, 1]), np.nan)
+    with np.errstate(invalid="ignore"):
+        flagged = dist > OUTLIER_K * sigma
+    for sel in problem._select:
+        extra = int(flagged[sel].sum()) - (sel.size - MIN_CORNERS)
+        if extra > 0:
+            keep = sel[flagged[sel]][np.argsort(dist[sel][flagged[sel]])[:extra]]
+            flagged[keep] = False
+    return dist, sigma, flagged
+
+
+def _reject_outliers(problem, sol, started, lo_m, hi_m, jacobian, jac_sparsity, options, counts):
+    """Find and drop the corners that the fit cannot explain (the module doc's rule).
+
+    ``problem``/``sol``/``started``: the last stage's fit on every admitted corner.
+    Returns (problem, sol, started, outliers, sigma): the final plain fit on the inliers
+    (the stage's own when no corner is flagged) and ``outliers`` [(view id, corner index,
+    distance px at the final fit)].
+    """
+    full = problem
+    none = np.zeros(full.points.shape[0], dtype=bool)
+    _, sigma, out = _outlier_test(full, sol.x, none)
+    if not out.any():
+        return problem, sol, started, [], sigma
+    robust = {**options, "loss": "huber", "f_scale": HUBER_K * sigma}
+    x = _solve(full, sol.x, lo_m, hi_m, jacobian, jac_sparsity, robust, counts).x
+    out = none
+    for _ in range(MAX_REJECTION_ROUNDS):
+        _, sigma, flagged = _outlier_test(full, x, out)
+        if np.array_equal(flagged, out) and problem is not full:
+            break
+        out = flagged
+        inliers = _drop(started, full, out)
+        problem = CalibrationProblem(full.rig0, full.board, inliers, full.intr_idx)
+        sol = _solve(problem, x, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
+        x = sol.x
+    dist = _outlier_test(full, x, out)[0]
+    outliers = [(full.ids[full.view[i]], int(full.corner[i]), float(dist[i])) for i in np.flatnonzero(out)]
+    return problem, sol, inliers, outliers, sigma
+
+
+def _drop(started, problem, out):
+    """``started`` [(id, pixels, mask)] with the corners flagged in ``out`` (problem order) unmasked."""
+    kept = []
+    for v, (view_id, px, use) in enumerate(started):
+        mask = use.copy()
+        mask[problem.corner[problem._select[v]][out[problem._select[v]]]] = False
+        kept.append((view_id, px, mask))
+    return kept
 
 
 def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx, max_rms_px, n_dropped,
@@ -632,6 +743,9 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         notes.append(f"{n_invalid} corners not visible at the optimum (left out of the statistics)")
     if n_dropped:
         notes.append(f"{n_dropped} usable corners left out (not visible at the last start)")
+    if common["outliers"]:
+        notes.append(f"{len(common['outliers'])} corners rejected as outliers (reprojection > "
+                     f"{OUTLIER_K * common['sigma']:.3g} px = {OUTLIER_K:.2f} x the robust noise sigma)")
     if skipped:
         notes.append(f"{len(skipped)} of {n_given} views skipped")
 
@@ -651,6 +765,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         n_stages=counts["stages"],
         skipped=skipped, initial_mirror=common["mirror0"], jacobian=common["jacobian"],
         tr_solver=common["tr_solver"], jac_sparsity=common["jac_sparsity"], rig=rig,
+        outliers=common["outliers"], noise_sigma_px=common["sigma"],
     )
 
 
@@ -770,6 +885,8 @@ def calibration_dict(result: CalibrationResult) -> dict:
         "derived": {k: {"value": v, "std": s} for k, (v, s) in result.derived.items()},
         "mirror_covariance": result.covariance[:4, :4] if result.covariance.size else None,
         "n_invalid": result.n_invalid, "n_dropped": result.n_dropped,
+        "outliers": [[view_id, k, d] for view_id, k, d in result.outliers],
+        "noise_sigma_px": result.noise_sigma_px, "outlier_threshold_px": OUTLIER_K * result.noise_sigma_px,
         "skipped": [{"id": i, "reason": r} for i, r in result.skipped],
         "initial_mirror": None if result.initial_mirror is None else
         {"center": result.initial_mirror.center, "radius": result.initial_mirror.radius},
@@ -821,5 +938,7 @@ def run(args) -> int:
               f"rms {result.rms_px:.4f}, max {result.max_px:.4f}; {result.nfev} evaluations, {result.time_s:.2f} s")
     for view_id, reason in result.skipped:
         print(f"  skipped {view_id}: {reason}")
+    for view_id, k, dist in result.outliers:
+        print(f"  outlier {view_id} corner {k}: {dist:.3f} px")
     print(f"  wrote {out}")
     return 0 if result.success else 1
