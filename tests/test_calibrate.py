@@ -328,4 +328,4 @@ def test_outliers_are_listed_in_calib_json(close_boards, tmp_path):
     assert doc["outlier_threshold_px"] == pytest.approx(cal.OUTLIER_K * doc["noise_sigma_px"])
     # The noise estimate is the detector's, not inflated by the bad corner.
     assert doc["noise_sigma_px"] == pytest.approx(DETECTOR_SIGMA_PX, rel=0.15)
-    assert "1 corners rejected as outliers" in doc["message"]
+    assert "1 corner rejected as outlier (reprojection > " in doc["message"]

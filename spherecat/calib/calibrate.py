@@ -744,8 +744,10 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
     if n_dropped:
         notes.append(f"{n_dropped} usable corners left out (not visible at the last start)")
     if common["outliers"]:
-        notes.append(f"{len(common['outliers'])} corners rejected as outliers (reprojection > "
-                     f"{OUTLIER_K * common['sigma']:.3g} px = {OUTLIER_K:.2f} x the robust noise sigma)")
+        n_out = len(common["outliers"])
+        what = "corner rejected as outlier" if n_out == 1 else "corners rejected as outliers"
+        notes.append(f"{n_out} {what} (reprojection > {OUTLIER_K * common['sigma']:.3g} px = "
+                     f"{OUTLIER_K:.2f} x the robust noise sigma)")
     if skipped:
         notes.append(f"{len(skipped)} of {n_given} views skipped")
 
