@@ -10,9 +10,11 @@ import pytest
 from scipy import stats
 
 import spherecat as sc
+from numdiff import central_difference
 from spherecat.calib import calibrate as cal
 from spherecat.calib.detect import FORMAT as DETECTIONS_FORMAT
 from spherecat.scene.scenefile import load_scene
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.render.truth import view_truth, write_truth
 
 SCENES_DIR = Path(__file__).resolve().parents[1] / "scenes"
@@ -42,7 +44,7 @@ def test_perturbed_start_stays_in_its_box(paper):
 
 
 def test_noise_free_detections_recover_the_truth(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses)
     res = cal.calibrate(start_rig(paper, 3), paper.board, obs)
     assert res.status == "converged" and res.success, res.message
     assert abs(res.mirror.radius - paper.mirror.radius) < 1e-6
@@ -57,7 +59,7 @@ def test_noise_free_detections_recover_the_truth(paper):
 
 def test_intrinsics_refinement_recovers_perturbed_intrinsics():
     scene = load_scene(SCENES_DIR / "offaxis.toml")  # distorted, off-axis mirror
-    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses)
     vec = scene.camera.intrinsics.copy()
     vec[:4] += [2.0, -1.5, 1.0, -0.5]
     rig0 = sc.Rig(sc.Camera.from_intrinsics(vec, scene.camera.size), cal.perturbed_mirror(scene.mirror, 1))
@@ -74,7 +76,7 @@ def test_intrinsics_refinement_recovers_perturbed_intrinsics():
 def test_converges_from_perturbed_starts_on_every_scene(path):
     scene = load_scene(path)
     sigma = 0.05
-    obs = cal.synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=11)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=sigma, seed=11)
     optima = []
     for seed in (0, 1):
         res = cal.calibrate(start_rig(scene, seed), scene.board, obs)
@@ -93,7 +95,7 @@ def test_reported_sigma_is_consistent_with_the_errors(quick):
     sigma, seeds = 0.05, range(30)
     d2, z, radius, distance, corr, std_distance = [], [], [], [], [], []
     for seed in seeds:
-        obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=sigma, seed=1000 + seed)
+        obs = synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=sigma, seed=1000 + seed)
         res = cal.calibrate(start_rig(quick, seed), quick.board, obs)
         assert res.success, res.message
         err = res.mirror.params - quick.mirror.params
@@ -121,7 +123,7 @@ def test_reported_sigma_is_consistent_with_the_errors(quick):
 
 def test_sparse_jacobian_matches_finite_differences(paper):
     board = paper.board
-    obs = cal.synthetic_observations(paper.rig, board, paper.poses[:3], sigma_px=0.2, seed=1)
+    obs = synthetic_observations(paper.rig, board, paper.poses[:3], sigma_px=0.2, seed=1)
     views = cal.check_observations(board, obs)
     problem = cal.CalibrationProblem(paper.rig, board, views, intrinsics=(0, 1, 2, 3, 4, 5, 6, 7, 8, 9))
     rng = np.random.default_rng(2)
@@ -132,14 +134,10 @@ def test_sparse_jacobian_matches_finite_differences(paper):
     assert visible.all()
     assert jac.format == "csr" and jac.shape == (2 * board.n * 3, 4 + 18 + 10)
     assert jac.nnz == 2 * board.n * 3 * (10 + 10)
-    fd = np.empty(jac.shape)
-    for j in range(x.size):
-        # The pixels are linear in each intrinsic, so a large step there has no
-        # truncation error and keeps round-off small for the tiny k2, k3 columns.
-        h = 1e-6 * max(1.0, abs(x[j])) if j < 22 else 1e-2
-        step = np.zeros_like(x)
-        step[j] = h
-        fd[:, j] = (problem.fun(x + step) - problem.fun(x - step)) / (2 * h)
+    # The pixels are linear in each intrinsic, so a large step there has no truncation
+    # error and keeps round-off small for the tiny k2, k3 columns.
+    steps = np.where(np.arange(x.size) < 22, 1e-6 * np.maximum(1.0, np.abs(x)), 1e-2)
+    fd = central_difference(problem.fun, x, steps)
     dense = jac.toarray()
     scale = np.abs(fd).max(axis=0) + 1e-12
     assert np.max(np.abs(dense - fd) / scale) < 1e-6
@@ -159,7 +157,7 @@ def test_no_detections(paper):
 
 
 def test_too_few_views(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:1], sigma_px=0.1)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:1], sigma_px=0.1)
     res = cal.calibrate(start_rig(paper, 0), paper.board, obs)
     assert res.status == "too_few_views" and not res.success
     assert "need >= 2" in res.message
@@ -168,7 +166,7 @@ def test_too_few_views(paper):
 def test_diverging_start_reports_the_bound(paper):
     # 60 mm off in depth, outside the default +-25 mm centre box around the start:
     # the optimum cannot be reached.
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses, sigma_px=0.05, seed=2)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses, sigma_px=0.05, seed=2)
     far = sc.SphericalMirror(paper.mirror.center + [0.0, 0.0, 60.0], paper.mirror.radius)
     res = cal.calibrate(paper.rig.with_mirror(far), paper.board, obs)
     assert res.status == "at_bound" and not res.success
@@ -178,14 +176,14 @@ def test_diverging_start_reports_the_bound(paper):
 def test_a_start_that_misses_the_corners_fails_initialisation(paper):
     # A 10 mm sphere images as a small disc: the corners' rays miss it.
     small = sc.SphericalMirror(paper.mirror.center, 10.0)
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:4], sigma_px=0.05)
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:4], sigma_px=0.05)
     res = cal.calibrate(paper.rig.with_mirror(small), paper.board, obs)
     assert res.status == "init_failed" and not res.success
     assert len(res.skipped) >= 3 and all("initial pose failed" in r for _, r in res.skipped)
 
 
 def test_bad_input_raises_value_error_naming_it(paper):
-    obs = cal.synthetic_observations(paper.rig, paper.board, paper.poses[:2])
+    obs = synthetic_observations(paper.rig, paper.board, paper.poses[:2])
     with pytest.raises(ValueError, match=r"observations\[0\].*pixels"):
         cal.calibrate(start_rig(paper, 0), paper.board, [("v", np.zeros((3, 2)), None)])
     with pytest.raises(ValueError, match="jacobian"):
@@ -266,3 +264,53 @@ def test_unreadable_dataset_exits_2(tmp_path, capsys):
     cal.add_arguments(parser)
     assert cal.run(parser.parse_args([str(tmp_path)])) == 2
     assert "truth.json" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- outliers
+
+#: The issue's set-up: quick.toml with 6 views 40-120 mm from the mirror, where one bad
+#: corner moved the radius by up to 13 sigma. Noise: the 0.063 px per coordinate that the
+#: clean fit of its renders measured (sigma_px, spherecat's detector at 16 spp).
+OUTLIER_SCENE = {"views.count": 6, "views.distance": [40.0, 120.0]}
+DETECTOR_SIGMA_PX = 0.063
+
+
+@pytest.fixture(scope="module")
+def close_boards():
+    scene = load_scene(SCENES_DIR / "quick.toml", overrides=OUTLIER_SCENE)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=DETECTOR_SIGMA_PX, seed=21)
+    clean = cal.calibrate(start_rig(scene, 0), scene.board, obs)
+    assert clean.success and not clean.outliers, clean.message
+    return scene, obs, clean
+
+
+@pytest.mark.parametrize("shift_px", [2.0, 5.0, 10.0, 50.0])
+def test_one_bad_corner_is_rejected_and_leaves_the_mirror_within_one_sigma(close_boards, shift_px):
+    scene, obs, clean = close_boards
+    rng = np.random.default_rng(int(shift_px))
+    std = np.r_[clean.std.center, clean.std.radius]
+    for v in range(len(obs)):
+        k = int(rng.integers(scene.board.n)) if v else 0  # view 0: a corner of the board's edge
+        turn = rng.uniform(0, 2 * np.pi)
+        bad = [(i, px.copy(), m) for i, px, m in obs]
+        bad[v][1][k] += shift_px * np.array([np.cos(turn), np.sin(turn)])
+        res = cal.calibrate(start_rig(scene, 0), scene.board, bad)
+        assert res.success, res.message
+        assert np.all(np.abs(res.mirror.params - clean.mirror.params) < std), (v, k)
+        assert [(i, c) for i, c, _ in res.outliers] == [(obs[v][0], k)]
+        assert res.outliers[0][2] == pytest.approx(shift_px, abs=0.5)
+        assert res.n_points == clean.n_points - 1 and np.isnan(dict(res.residuals_px)[obs[v][0]][k])
+
+
+def test_outliers_are_listed_in_calib_json(close_boards, tmp_path):
+    scene, obs, _ = close_boards
+    bad = [(i, px.copy(), m) for i, px, m in obs]
+    bad[2][1][7, 0] += 10.0
+    res = cal.calibrate(start_rig(scene, 0), scene.board, bad)
+    doc = json.loads(cal.write_calibration(res, tmp_path / "calib.json").read_text())
+    assert [row[:2] for row in doc["outliers"]] == [[obs[2][0], 7]]
+    assert doc["outliers"][0][2] == pytest.approx(10.0, abs=0.5)
+    assert doc["outlier_threshold_px"] == pytest.approx(cal.OUTLIER_K * doc["noise_sigma_px"])
+    # The noise estimate is the detector's, not inflated by the bad corner.
+    assert doc["noise_sigma_px"] == pytest.approx(DETECTOR_SIGMA_PX, rel=0.15)
+    assert "1 corner rejected as outlier (reprojection > " in doc["message"]

@@ -44,7 +44,7 @@ from spherecat.model.camera import Camera
 from spherecat.model.mirror import SphericalMirror
 from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose
+from spherecat.model.poses import Pose
 from spherecat.scene.scenefile import name_problem
 
 TRUTH_FILE = "truth.json"

@@ -106,7 +106,8 @@ from spherecat.model.mirror import SphericalMirror
 from spherecat.model.project import Status
 from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
+from spherecat.model.poses import Pose
+from spherecat.scene.posegen import PoseGenerationError, generate_poses
 
 
 class SceneError(ValueError):

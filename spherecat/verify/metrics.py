@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
-from scipy.spatial.transform import Rotation
 
 from spherecat.baseline import central
+from spherecat.model.poses import rotation_error
 
 NAN = float("nan")
 
@@ -202,7 +202,7 @@ def pose_metrics(truth, calib) -> PoseMetrics:
         est_poses.append(None if pose is None else (pose.R, pose.tvec))
         if pose is None:
             continue
-        row = rows[v.id] = {"rot_err_deg": float(np.degrees(Rotation.from_matrix(pose.R @ v.pose.R.T).magnitude())),
+        row = rows[v.id] = {"rot_err_deg": float(np.degrees(rotation_error(pose.R, v.pose.R))),
                             "trans_err_mm": float(np.linalg.norm(pose.tvec - v.tvec))}
         rot.append(row["rot_err_deg"])
         trans.append(row["trans_err_mm"])
