@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 import spherecat as sc
 from spherecat.calib import calibrate as cal
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.render.truth import Truth, view_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.verify import cli, hooks, validate
@@ -320,7 +321,7 @@ def test_table1_harness_rows_reach_the_same_optimum():
     limits, and finite differences need a residual evaluation per unknown per Jacobian."""
     bench = _bench()
     quick = load_scene(REPO / "scenes" / "quick.toml")
-    obs = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
+    obs = synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=5)
     rig0 = quick.rig.with_mirror(cal.perturbed_mirror(quick.mirror, 0))
     rows = bench.table1(rig0, quick.board, obs, methods=bench.TABLE1_METHODS[:2], truth=quick.mirror)
     analytic, fd = rows
@@ -338,7 +339,7 @@ def test_jacobian_agreement_is_deterministic_and_within_its_limits():
     quick = load_scene(REPO / "scenes" / "quick.toml")
     views = tuple(view_truth(quick.rig, quick.board, p, i) for i, p in enumerate(quick.poses))
     truth = Truth(quick.name, None, quick.camera, quick.mirror, quick.board, views, {})
-    noisy = cal.synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=3,
+    noisy = synthetic_observations(quick.rig, quick.board, quick.poses, sigma_px=0.05, seed=3,
                                        ids=[v.id for v in views])
     detections = {i: (np.where(ok[:, None], px, np.nan), True, "") for i, px, ok in noisy}
     rows = validate.jacobian_agreement(truth, detections, seed=1)
