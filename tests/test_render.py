@@ -20,6 +20,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import mitsuba as mi
@@ -32,6 +33,8 @@ from spherecat.io import atomic
 from spherecat.render import llvm, render, truth
 from spherecat.scene.scenefile import load_scene, scene_from_dict
 from spherecat.scene.posegen import Pose
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 def _scene(**changes):
@@ -155,6 +158,45 @@ def test_geometry_reflected_rays_pass_through_corners(variant, scene):
         worst_board = max(worst_board, np.linalg.norm(on_board - corner, axis=-1).max())
     assert worst_line < 1e-3
     assert worst_board < 1e-3
+
+
+def _mitsuba_sees(mi_scene, scene, vt):
+    """(N,) bool per corner, by Mitsuba's own ray tracing of the whole scene: the ray
+    through corners_px first meets the mirror, and its reflection at Mitsuba's hit
+    first meets the board within 1e-3 mm of the corner (NaN pixels: False)."""
+    center, n = scene.mirror.center, len(vt.corners_px)
+    finite = np.all(np.isfinite(vt.corners_px), axis=-1)
+    d, _ = scene.camera.unproject(np.where(finite[:, None], vt.corners_px, scene.camera.K[:2, 2]))
+    origin = np.broadcast_to(-center, (n, 3))
+    si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                                         mi.Vector3f(*d.T.astype(np.float32))))
+    hit = np.array(si.p, dtype=np.float64).T
+    normal = np.array(si.n, dtype=np.float64).T
+    on_mirror = np.array(si.is_valid()) & (np.abs(np.linalg.norm(hit, axis=-1) - scene.mirror.radius) < 1e-3)
+    reflected = d - 2.0 * np.sum(d * normal, axis=-1, keepdims=True) * normal
+    reflected /= np.linalg.norm(reflected, axis=-1, keepdims=True)
+    start = hit + reflected * 1.0
+    si2 = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*start.T.astype(np.float32)),
+                                          mi.Vector3f(*reflected.T.astype(np.float32))))
+    landed = np.linalg.norm(np.array(si2.p, dtype=np.float64).T - (vt.corners_cam - center), axis=-1)
+    return finite & on_mirror & np.array(si2.is_valid()) & (landed < 1e-3)
+
+
+@pytest.mark.parametrize("tvec, n_visible", [([0.0, 0.0, 100.0], 0), ([0.0, 40.0, 100.0], 11)])
+def test_truth_of_a_board_hiding_the_mirror_matches_mitsuba(variant, tvec, n_visible):
+    """Issue 9 item 1: quick.toml with a board between the camera and the mirror (all
+    its corners have a reflection, status VISIBLE). Every corner's visibility in the
+    truth is what Mitsuba's ray tracing of the whole scene finds: none for the
+    issue's pose (the old truth said 54 of 54), some for a board half across the view."""
+    quick = load_scene(SCENES / "quick.toml")
+    pose = Pose([0.0, 0.0, 0.0], tvec)
+    scene = dataclasses.replace(quick, poses=(pose,))
+    vt = truth.view_truth(scene.rig, scene.board, pose, 0)
+    assert np.all(np.asarray(scene.rig.project(vt.corners_cam).status) == 0)
+    mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
+    seen = _mitsuba_sees(mi_scene, scene, vt)
+    np.testing.assert_array_equal(vt.visible, seen)
+    assert vt.visible.sum() == n_visible
 
 
 # ------------------------------------------------------------------------ photometry

@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import stat
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,8 +22,10 @@ from scipy.spatial.transform import Rotation
 import spherecat as sc
 from spherecat.io import atomic
 from spherecat.render import truth
-from spherecat.scene.scenefile import scene_from_dict
+from spherecat.scene.scenefile import SceneError, load_scene, scene_from_dict
 from spherecat.scene.posegen import Pose
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +109,27 @@ def test_hidden_and_out_of_image_corners(scene, tmp_path):
             off = v.corners_cam[k] - rays.origin
             assert np.linalg.norm(off - np.dot(off, rays.direction) * rays.direction) < 1e-6
     assert seen_null and seen_outside and seen_visible
+
+
+def test_explicit_pose_hiding_the_mirror_is_rejected_at_load(tmp_path):
+    """Issue 9 item 1: quick.toml with a pose whose board stands between the camera and
+    the mirror (rvec 0, tvec [0, 0, 100]; every corner has a reflection) is rejected
+    with the file and the field. Independently: the segment from each reflection point
+    to the camera centre crosses the board's plane z = 100 inside its outline."""
+    text = (SCENES / "quick.toml").read_text().replace("count = 4\n", "")
+    text = text.replace("[render]", "[[views.pose]]\nrvec = [0.0, 0.0, 0.0]\ntvec = [0.0, 0.0, 100.0]\n\n[render]")
+    path = tmp_path / "blocked.toml"
+    path.write_text(text)
+    with pytest.raises(SceneError, match=rf"^{re.escape(str(path))}: views\.pose\[0\]: 54 of 54 corners are hidden"
+                                         r" by the board itself"):
+        load_scene(path)
+    # the independent check: each reflection point's segment to the camera centre meets
+    # the plane z = 100 at S * 100 / S_z, inside the board's outline (board frame = camera frame - t)
+    quick = load_scene(SCENES / "quick.toml")
+    S = quick.rig.project(Pose([0.0, 0.0, 0.0], [0.0, 0.0, 100.0]).transform(quick.board.points)).reflection
+    on_plane = S[:, :2] * (100.0 / S[:, 2:3])
+    lo, hi = quick.board.outline[:, :2].min(axis=0), quick.board.outline[:, :2].max(axis=0)
+    assert np.all((on_plane >= lo) & (on_plane <= hi))
 
 
 def test_load_truth_errors_name_file_and_field(tmp_path):

@@ -24,7 +24,8 @@ views. truth.json::
 Units: mm, camera frame (OpenCV); pixels in OpenCV's convention (centres at integers).
 ``corners_cam`` are the board's inner corners in the camera frame, in board order
 (k = j*cols + i); ``corners_px`` is the model's forward projection of them (null where
-it has none); ``visible`` is status VISIBLE and inside the image.
+it has none); ``visible`` is status VISIBLE, inside the image and not hidden by the
+board itself (see :func:`view_truth`); a hidden corner keeps its pixel.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ import numpy as np
 import spherecat as sc
 from spherecat.io import atomic
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose
+from spherecat.scene.posegen import Pose, board_blocks_reflection
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"
@@ -106,10 +107,15 @@ class Truth:
 
 
 def view_truth(rig, board: Board, pose: Pose, index: int) -> ViewTruth:
-    """Ground truth of one view: the corners through the model's forward projection."""
+    """Ground truth of one view, from the whole scene: the corners through the model's
+    forward projection, visible where the reflection exists (status VISIBLE: the
+    mirror hides nothing on the path), images inside the image, and the board itself
+    does not stand between the camera and the reflection point
+    (:func:`spherecat.scene.posegen.board_blocks_reflection`)."""
     corners_cam = pose.transform(board.points)
     proj = rig.project(corners_cam)
-    visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool)
+    blocked = board_blocks_reflection(board, pose, proj.reflection)
+    visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool) & ~blocked
     return ViewTruth(
         id=view_id(index),
         image=image_name(index),

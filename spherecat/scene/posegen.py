@@ -345,6 +345,39 @@ def pose_metrics(rig: Any, board: Board, poses: list[Pose] | tuple[Pose, ...]) -
     return PoseMetrics(**_metrics(rig, board, R, t))
 
 
+def board_blocks_reflection(board: Board, pose: Pose, reflection: Any) -> np.ndarray:
+    """(N,) bool: True where the board itself hides a reflection from the camera.
+
+    ``reflection`` (N, 3) holds the reflection points S (camera frame, mm; NaN where a
+    point has none, which gives False) of points X on the board placed by ``pose``.
+    The light path X -> S -> O (camera centre, the origin) must be free of every
+    object of the scene: the mirror, the board and nothing else (the lamp is a point).
+
+    - Mirror: a VISIBLE status means both segments leave the ball outwards at S
+      (``(S - c)·(O - S) > 0`` and ``(S - c)·(X - S) > 0``); a ball is convex, so
+      neither meets it again. This function does not repeat that test.
+    - Board, segment X -> S: the board is planar and X lies on it, so the segment
+      meets it only at X (unless it runs inside the plane, a grazing ray of zero
+      measure).
+    - Board, segment S -> O: blocked where it crosses the board's plane inside the
+      board's outline (white border included), ``board.outline``. The rendered
+      rectangle rounds the border to 1/64 square, which moves its edge by less than
+      square/128; a crossing closer than that to the edge is the only ambiguous case.
+    """
+    S = np.asarray(reflection, dtype=np.float64)
+    normal, t = pose.R[:, 2], pose.tvec
+    side_s = (S - t) @ normal
+    side_o = -(t @ normal)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        crosses = (side_s * side_o <= 0) & (side_s != side_o)
+        hit = S * (1.0 - side_s / (side_s - side_o))[..., None]
+    local = (hit - t) @ pose.R
+    lo, hi = board.outline.min(axis=0), board.outline.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        inside = np.all((local[..., :2] >= lo[:2]) & (local[..., :2] <= hi[:2]), axis=-1)
+    return crosses & inside
+
+
 def _failures(m: dict[str, np.ndarray], max_radial: float, min_edge_px: float) -> dict[str, np.ndarray]:
     """Per-constraint rejection masks, in the order the constraints are documented."""
     with np.errstate(invalid="ignore"):

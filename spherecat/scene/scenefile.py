@@ -9,7 +9,8 @@ Every problem raises :class:`SceneError` (a ValueError) whose message reads
 ``"<file>: <dotted.field>: <what is wrong>"``: TOML syntax errors (with the line),
 missing required fields, wrong types (a bool is not a number, a float is not an
 integer), wrong lengths, unknown keys (with a did-you-mean suggestion), out-of-range
-values, a camera inside the mirror, explicit poses whose corners are not all visible,
+values, a camera inside the mirror, explicit poses whose corners are not all visible
+(the board standing between the camera and a corner's reflection included),
 and views that cannot be generated.
 
 Schema (units: mm, pixels; defaults in parentheses; the rest is required)::
@@ -72,7 +73,7 @@ import numpy as np
 
 import spherecat as sc
 from spherecat.scene.board import Board
-from spherecat.scene.posegen import Pose, PoseGenerationError, generate_poses
+from spherecat.scene.posegen import Pose, PoseGenerationError, board_blocks_reflection, generate_poses
 
 
 class SceneError(ValueError):
@@ -470,14 +471,21 @@ def _explicit_poses(views_t: _Table, count: int | None) -> list[Pose] | None:
 
 
 def _check_visible(rig: Any, board: Board, poses: list[Pose], views_t: _Table) -> None:
+    """Reject an explicit pose unless every corner's reflection exists and the board
+    does not stand between the camera and it (the truth's rule, see
+    :func:`spherecat.scene.posegen.board_blocks_reflection`)."""
     for i, pose in enumerate(poses):
-        status = np.asarray(rig.project(pose.transform(board.points)).status)
-        hidden = np.flatnonzero(status != sc.Status.VISIBLE)
-        if hidden.size:
-            reasons = ", ".join(f"{k} ({sc.Status(int(status[k])).name})" for k in hidden[:8])
-            more = f" and {hidden.size - 8} more" if hidden.size > 8 else ""
+        proj = rig.project(pose.transform(board.points))
+        status = np.asarray(proj.status)
+        what = "are not visible"
+        reasons = [f"{k} ({sc.Status(int(s)).name})" for k, s in enumerate(status) if s != sc.Status.VISIBLE]
+        if not reasons:
+            what = "are hidden by the board itself, which stands between the camera and their reflections"
+            reasons = [str(k) for k in np.flatnonzero(board_blocks_reflection(board, pose, proj.reflection))]
+        if reasons:
+            more = f" and {len(reasons) - 8} more" if len(reasons) > 8 else ""
             raise SceneError(
                 views_t.source,
                 f"{views_t.name('pose')}[{i}]",
-                f"{hidden.size} of {board.n} corners are not visible: {reasons}{more}",
+                f"{len(reasons)} of {board.n} corners {what}: {', '.join(reasons[:8])}{more}",
             )
