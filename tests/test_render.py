@@ -263,7 +263,6 @@ def test_photometry_corners_match_truth(variant, scene):
     errors = []
     for index in (0, 1):
         pose = hq.poses[index]
-        assert not render.board_directly_visible(hq, pose)
         black = np.zeros((hq.camera.height, hq.camera.width, 3), np.float32)
         image, crop = render.render_view(hq, index, variant=variant, background=black)
         grey = image[:, :, 1].astype(np.float64)
@@ -312,7 +311,6 @@ def test_background_is_each_view_outside_its_crop(variant):
     scene = _tiny()
     background = render.render_background(scene, variant=variant)
     for pose in scene.poses:
-        assert not render.board_directly_visible(scene, pose)
         full = np.array(mi.render(mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=16)),
                                   spp=16, seed=9))
         x, y, w, h = render.board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
@@ -322,19 +320,43 @@ def test_background_is_each_view_outside_its_crop(variant):
         assert abs(diff.mean()) < 1e-4 and np.abs(diff).max() < 0.02
 
 
-def test_directly_visible_board_gets_its_own_context(variant):
-    """A board between the camera and the mirror, seen directly in the image corner:
-    detected, and rendered there instead of the background."""
-    scene = _tiny()
+def _first_hit_is_board(scene, pose, variant):
+    """(H, W) bool: Mitsuba's ray through the pixel centre first meets the board (a hit
+    that is not on the sphere of the mirror)."""
+    cam = scene.camera
+    mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    d, _ = cam.unproject(np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64))
+    origin = np.broadcast_to(-scene.mirror.center, d.shape)
+    si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                                         mi.Vector3f(*d.T.astype(np.float32))))
+    hit = np.array(si.p, dtype=np.float64).T
+    board = np.array(si.is_valid()) & (np.linalg.norm(hit, axis=-1) > scene.mirror.radius + 1e-2)
+    return board.reshape(cam.height, cam.width)
+
+
+def test_crop_reproduces_full_frame_pixels(variant):
+    """Issue 9 item 1, side observation: a board seen directly (between the camera and
+    the mirror, in the image corner) was uniform grey inside the crop and a noisy
+    checker outside it (4 spp there). A view assembled from its crop and the
+    background must show what a full-frame render shows: over the pixels where
+    Mitsuba's ray tracing sees the board directly, and over all others, the variance
+    of (view - full render) equals that of (full render - full render, other seed)."""
+    scene = _tiny(**{"render.spp": 16})
     R = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # printed face to the mirror
-    pose_in_view = Pose.from_matrix(R, [-218.0, -49.0, 150.0])  # covers u < 80, v < 80
-    near = dataclasses.replace(scene, poses=(pose_in_view,))
-    assert render.board_directly_visible(near, pose_in_view)
-    background = render.render_background(near, variant=variant)
-    image, _ = render.render_view(near, 0, variant=variant, background=background)
-    corner = np.abs(image[2:50, 2:50] - background[2:50, 2:50])
-    assert corner.mean() > 0.1
-    assert np.abs(image[-40:, -40:] - background[-40:, -40:]).mean() < 0.01
+    pose = Pose.from_matrix(R, [-218.0, -49.0, 150.0])  # covers u < 80, v < 80
+    near = dataclasses.replace(scene, poses=(pose,))
+    direct = _first_hit_is_board(near, pose, variant)
+    assert direct.sum() > 2000
+    image, crop = render.render_view(near, 0, variant=variant, background=render.render_background(near, variant=variant))
+    x, y, w, h = crop
+    assert direct[:y].sum() == direct[y + h:].sum() == direct[:, :x].sum() == direct[:, x + w:].sum() == 0
+    full = [np.array(mi.render(mi.load_dict(render.scene_dict(near, pose, variant=variant, spp=16)), spp=16,
+                               seed=seed))[:, :, 1] for seed in (101, 202)]
+    for region in (direct, ~direct):
+        ratio = np.var((image[:, :, 1] - full[0])[region]) / np.var((full[1] - full[0])[region])
+        assert 0.8 < ratio < 1.25, ratio
+        assert abs(np.mean((image[:, :, 1] - full[0])[region])) < 3e-3
 
 
 # -------------------------------------------------------------- outputs and resume

@@ -50,11 +50,14 @@ pattern (facing the mirror) in a black world: the exact geometry reference.
 
 Speed
 -----
-Only the board's footprint is rendered at the scene's spp: the forward projection of
-the board (border included) plus ``render.margin_px``, as a film crop window. Outside
-it a view is the scene without the board (mirror and environment), rendered once per
-run at ``BACKGROUND_SPP``; a view whose board the camera also sees directly gets its
-own full-frame pass at ``CONTEXT_SPP`` instead.
+Only the board's footprint is rendered per view: the box holding the board's mirror
+image (its forward projection) and its direct image (where the camera sees the board
+itself), plus ``render.margin_px``, as a film crop window. Outside it a view is the
+scene without the board (mirror and environment), rendered once per run. Both are
+rendered at the scene's spp, so a crop never changes what a pixel shows, only which
+random numbers it gets. (It used to: a directly seen board was rendered at 4 spp
+outside the crop and at the scene's spp inside, a noisy checker next to a smooth
+one.)
 """
 
 from __future__ import annotations
@@ -80,12 +83,9 @@ from spherecat.render.sensor import apply_sensor, view_rng
 
 #: Bump when a change alters rendered pixels: finished views of older runs are redone.
 RENDER_VERSION = 1
-#: Samples per pixel of the frame without the board, rendered once per run: the image
-#: outside every board crop.
-BACKGROUND_SPP = 16
-#: Samples per pixel of a view's own full-frame pass, used instead of the background
-#: when the camera sees the board directly.
-CONTEXT_SPP = 4
+#: The board's direct image is taken from its part at least this far in front of the
+#: camera, mm (the part behind images nowhere; nearer, it images off the frame).
+DIRECT_NEAR_MM = 1e-3
 #: Diffuse reflectance of the white and black squares.
 WHITE = 0.8
 BLACK = 0.04
@@ -267,16 +267,72 @@ def board_samples(board, n: int = FOOTPRINT_SAMPLES) -> np.ndarray:
     return np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=-1)
 
 
-def board_footprint(rig, board, pose, margin_px: int) -> tuple[int, int, int, int] | None:
-    """Crop window (x, y, width, height), whole pixels, holding the board's mirror image.
+def _clip_in_front(polygon: np.ndarray, near: float) -> np.ndarray:
+    """The part of a convex planar polygon (V, 3), camera frame, with z >= ``near``
+    (Sutherland-Hodgman against one plane); (0, 3) when none of it is."""
+    out = []
+    for a, b in zip(polygon, np.roll(polygon, -1, axis=0)):
+        if a[2] >= near:
+            out.append(a)
+        if (a[2] >= near) != (b[2] >= near):
+            out.append(a + (near - a[2]) / (b[2] - a[2]) * (b - a))
+    return np.array(out).reshape(-1, 3)
 
-    The board (border included) is sampled on a grid and forward projected; the
-    bounding box of the valid pixels, grown by ``margin_px`` and clipped to the image.
-    None when no part of the board is visible in the mirror.
+
+def _frame_edge(camera) -> np.ndarray:
+    """(M, 2) points every half pixel along the image's outer edge (u = -0.5 or
+    W - 0.5, v = -0.5 or H - 0.5)."""
+    w, h = camera.width, camera.height
+    u = np.linspace(-0.5, w - 0.5, 2 * w + 1)
+    v = np.linspace(-0.5, h - 0.5, 2 * h + 1)
+    return np.concatenate([np.stack([u, np.full_like(u, e)], -1) for e in (-0.5, h - 0.5)]
+                          + [np.stack([np.full_like(v, e), v], -1) for e in (-0.5, w - 0.5)])
+
+
+def direct_pixels(camera, board, pose, n: int = 4 * FOOTPRINT_SAMPLES) -> np.ndarray:
+    """(M, 2) in-image pixels whose bounding box holds the board's direct image (the
+    camera looking at the board itself, not at its reflection) inside the frame.
+
+    The in-frame part of that image is bounded by the images of the board's edges
+    (outline, border included) and by the frame's edge, so its box is spanned by
+    (a) the edges, clipped to z >= DIRECT_NEAR_MM, sampled ``n`` times each, kept
+    where the lens images them one-to-one (``Camera.in_domain``) and inside the
+    image, and (b) the points of the frame's edge whose rays meet the board. The lens
+    is taken to be one-to-one over the whole frame (as the renderer's sensor is).
+    Occlusion by the mirror is ignored: the box may be larger than the visible part,
+    never smaller.
+    """
+    polygon = _clip_in_front(pose.transform(board.outline), DIRECT_NEAR_MM)
+    s = np.linspace(0.0, 1.0, n, endpoint=False)[:, None, None]
+    edges = (polygon + s * (np.roll(polygon, -1, axis=0) - polygon)).reshape(-1, 3)
+    pixels = camera.project(edges[camera.in_domain(edges)])
+    rim = _frame_edge(camera)
+    d, valid = camera.unproject(rim)
+    normal, t = pose.R[:, 2], pose.tvec
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hit = ((t @ normal) / (d @ normal))[:, None] * d
+    local = (hit - t) @ pose.R
+    lo, hi = board.outline.min(axis=0), board.outline.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        meets = valid & (hit[:, 2] > 0) & np.all((local[:, :2] >= lo[:2]) & (local[:, :2] <= hi[:2]), axis=-1)
+    pixels = np.concatenate([pixels[camera.in_image(pixels)], rim[meets]])
+    return pixels
+
+
+def board_footprint(rig, board, pose, margin_px: int) -> tuple[int, int, int, int] | None:
+    """Crop window (x, y, width, height), whole pixels, holding every pixel where the
+    board appears: its mirror image and its direct image.
+
+    Mirror image: the board (border included) sampled on a grid and forward projected.
+    Direct image: the bounding box of :func:`direct_pixels`. The bounding box of both,
+    grown by ``margin_px`` and clipped to the image; None when the board appears
+    nowhere. Outside this window a view is the scene without the board (see
+    :func:`render_background`).
     """
     proj = rig.project(pose.transform(board_samples(board)))
     pixels = np.asarray(proj.pixels)[np.asarray(proj.valid, dtype=bool)]
-    pixels = pixels[np.all(np.isfinite(pixels), axis=-1)]
+    pixels = np.concatenate([pixels[np.all(np.isfinite(pixels), axis=-1)],
+                             direct_pixels(rig.camera, board, pose)])
     width, height = rig.camera.width, rig.camera.height
     if pixels.size == 0:
         return None
@@ -432,59 +488,42 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
 # -------------------------------------------------------------------------- rendering
 
 
-def board_directly_visible(scene, pose) -> bool:
-    """True when the camera sees part of the board itself, not only its reflection:
-    a board sample in front of the camera, inside the image and not behind the mirror."""
-    points = pose.transform(board_samples(scene.board))
-    pixels = scene.camera.project(points)
-    seen = np.all(np.isfinite(pixels), axis=-1) & scene.camera.in_image(pixels) & (points[:, 2] > 0)
-    if not np.any(seen):
-        return False
-    # the segment from the camera centre to the point misses the ball, or reaches the
-    # point before the ball
-    c, r = np.asarray(scene.mirror.center), scene.mirror.radius
-    length = np.linalg.norm(points, axis=-1)
-    u = points / length[:, None]
-    along = u @ c
-    miss = along**2 - (c @ c - r * r)
-    near = along - np.sqrt(np.maximum(miss, 0.0))
-    clear = (miss <= 0) | (near <= 0) | (near >= length)
-    return bool(np.any(seen & clear))
-
-
 def _seed(scene, stream: int) -> int:
     return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
 
 
-def render_background(scene, *, variant: str, spp: int = BACKGROUND_SPP) -> np.ndarray:
+def render_background(scene, *, variant: str) -> np.ndarray:
     """(H, W, C) float32 linear frame without the board: the mirror and the environment
-    (black for an emissive board). Outside a view's crop this is that view's image,
-    unless the board is directly visible (see :func:`board_directly_visible`)."""
+    (black for an emissive board), at the scene's spp. Outside a view's
+    :func:`board_footprint` the board neither appears nor changes what a pixel sees
+    (the lamp lights only the board; the mirror is a delta BSDF), so there this is the
+    view's image, with the same sampling as inside the crop."""
     import mitsuba as mi
 
+    spp = scene.render.spp
     full = mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp))
     return np.array(mi.render(full, spp=spp, seed=_seed(scene, 0)), dtype=np.float32)
 
 
-def render_view(scene, index: int, *, variant: str, spp: int | None = None,
+def render_view(scene, index: int, *, variant: str,
                 background: np.ndarray | None = None) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
     """Render view ``index``: (H, W, C) float32 linear image (C = 3 for RGB variants,
     1 for mono), and the crop window used.
 
-    The board's footprint is rendered at ``spp`` (the scene's by default) and pasted into
-    ``background`` (from :func:`render_background`). Without one, or when the board is
-    directly visible, the rest of the frame is rendered for this view at CONTEXT_SPP.
+    The board's footprint (:func:`board_footprint`) is rendered at the scene's spp and
+    pasted into ``background`` (from :func:`render_background`); without one the whole
+    frame is rendered with the board. Either way every pixel has the same scene and
+    sampling: a crop changes only which random numbers a pixel gets.
     """
     import mitsuba as mi
 
-    spp = scene.render.spp if spp is None else int(spp)
+    spp = scene.render.spp
     pose = scene.poses[index]
+    if background is None:
+        full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp))
+        return np.array(mi.render(full, spp=spp, seed=_seed(scene, 2 * index + 2)), dtype=np.float32), None
     crop = board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
-    if background is None or board_directly_visible(scene, pose):
-        full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=CONTEXT_SPP))
-        image = np.array(mi.render(full, spp=CONTEXT_SPP, seed=_seed(scene, 2 * index + 1)), dtype=np.float32)
-    else:
-        image = np.array(background, dtype=np.float32, copy=True)
+    image = np.array(background, dtype=np.float32, copy=True)
     if crop is not None:
         part = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp, crop=crop))
         x, y, w, h = crop
@@ -503,7 +542,6 @@ def view_hash(scene, index: int, variant: str) -> str:
         "board": [board.cols, board.rows, board.square, board.border],
         "pose": [pose.rvec.tolist(), pose.tvec.tolist()], "seed": scene.seed, "index": index,
         "render": dataclasses.asdict(scene.render), "sensor": dataclasses.asdict(scene.sensor),
-        "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
@@ -583,7 +621,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
             background_time = time.perf_counter() - t0
             if progress:
                 tqdm.write(f"background (the scene without the board): {background_time:.1f} s, "
-                           f"{BACKGROUND_SPP} spp", file=sys.stderr)
+                           f"{scene.render.spp} spp", file=sys.stderr)
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
         dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
@@ -592,8 +630,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
             "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
-            "spp": scene.render.spp, "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
-            "variant": variant})
+            "spp": scene.render.spp, "variant": variant})
         done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
         if progress:
             where = "no board in the image" if crop is None else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})"
