@@ -199,6 +199,42 @@ def test_truth_of_a_board_hiding_the_mirror_matches_mitsuba(variant, tvec, n_vis
     assert vt.visible.sum() == n_visible
 
 
+# ------------------------------------------------------------- samples per pixel
+
+
+def test_sample_passes_are_counts_mitsuba_keeps(variant):
+    """Issue 9 item 11: ``spp = 17`` was recorded as 17 while multijitter rendered 20.
+    Every pass count is one that Mitsuba's multijitter sampler keeps as it is (its own
+    sample_count()), the passes add up to spp exactly, and the reproducible counts are
+    exactly the powers of two that Mitsuba keeps."""
+    level = mi.log_level()
+    mi.set_log_level(mi.LogLevel.Error)
+    try:
+        kept = {c for c in (2**k for k in range(13))
+                if mi.load_dict({"type": "multijitter", "sample_count": c}).sample_count() == c}
+        assert mi.load_dict({"type": "multijitter", "sample_count": 17}).sample_count() == 20
+    finally:
+        mi.set_log_level(level)
+    assert set(render.sample_passes(8191)) == kept
+    for spp in range(1, 300):
+        passes = render.sample_passes(spp)
+        assert sum(passes) == spp and set(passes) <= kept and list(passes) == sorted(passes, reverse=True)
+    assert render.sample_passes(17) == (16, 1) and render.sample_passes(256) == (256,)
+
+
+def test_render_is_bit_reproducible_at_spp_17(variant):
+    """Issue 9 item 11: two renders at spp 17 differed in 5-10 pixels per view (Dr.Jit
+    threads adding the partial sums of a pixel whose 20 samples straddle two blocks,
+    in either order). Two full-frame renders of a quick view at spp 17 are now equal
+    bit for bit (old code: 50 of 921600 values differed over three renders)."""
+    quick = load_scene(SCENES / "quick.toml")
+    scene = dataclasses.replace(quick, render=dataclasses.replace(quick.render, spp=17), poses=quick.poses[:1])
+    first, _ = render.render_view(scene, 0, variant=variant)
+    assert first.mean() > 0.05
+    again, _ = render.render_view(scene, 0, variant=variant)
+    np.testing.assert_array_equal(again, first)
+
+
 # ------------------------------------------------------------------------ photometry
 
 

@@ -25,7 +25,10 @@ Geometry (exact to well under 0.005 px)
   weighs what Mitsuba's ``direct`` integrator returns along that line (the board lit by
   one emitter sample, or the environment: no caustic paths, so no fireflies).
 - Box reconstruction filter and a multijitter sampler: a pixel is the area average of
-  the scene, with stratified samples.
+  the scene, with stratified samples. The scene's spp is rendered as passes of counts
+  that multijitter keeps and that render the same bit for bit on every run (17 =
+  16 + 1; see :func:`sample_passes`): exactly spp samples, and reproducible renders
+  (multijitter alone turns 17 into 20, whose sums vary by an ulp between runs).
 - scalar_rgb (no usable LLVM) cannot run Python plugins at speed; it renders with the
   built-in ``perspective`` sensor and ``path`` integrator (max depth 3). That needs
   fx = fy, no skew and no distortion (otherwise the Python sensor is used, very slowly)
@@ -83,6 +86,8 @@ from spherecat.render.sensor import apply_sensor, view_rng
 
 #: Bump when a change alters rendered pixels: finished views of older runs are redone.
 RENDER_VERSION = 1
+#: Largest sample count of one render pass (a Dr.Jit LLVM block is 16384 lanes).
+MAX_PASS_SPP = 4096
 #: The board's direct image is taken from its part at least this far in front of the
 #: camera, mm (the part behind images nowhere; nearer, it images off the frame).
 DIRECT_NEAR_MM = 1e-3
@@ -440,7 +445,7 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
             "sample_border": False}
     if crop is not None:
         film.update(crop_offset_x=crop[0], crop_offset_y=crop[1], crop_width=crop[2], crop_height=crop[3])
-    sampler = {"type": "multijitter", "sample_count": int(spp)}
+    sampler = {"type": "multijitter", "sample_count": sample_passes(spp)[0]}
     llvm_variant = variant.startswith("llvm")
     K, dist = cam.K, cam.dist
     if llvm_variant or not is_pinhole(cam):
@@ -488,8 +493,56 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
 # -------------------------------------------------------------------------- rendering
 
 
-def _seed(scene, stream: int) -> int:
-    return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
+def _seed(scene, stream: int, part: int = 0) -> int:
+    """Mitsuba's seed for one render pass: ``stream`` numbers the frames of a run
+    (0 background, 2 i + 2 view i), ``part`` the pass (see :func:`sample_passes`)."""
+    if part == 0:
+        return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
+    return int(np.random.SeedSequence([int(scene.seed), int(stream), int(part)]).generate_state(1)[0])
+
+
+def _is_reproducible(count: int) -> bool:
+    """True for a sample count that renders bit for bit the same on every run.
+
+    Mitsuba's multijitter sampler lays ``n`` samples on a grid of ``floor(sqrt(n))``
+    rows by ``ceil(n / rows)`` columns and takes that many (17 -> 20, 32 -> 35, 128 ->
+    132). The LLVM backend runs a kernel in blocks of 16384 lanes on several threads,
+    and a pixel's samples are consecutive lanes added into the pixel with atomic adds:
+    when a pixel's samples straddle two blocks, two threads add their partial sums in
+    either order, and the float32 result differs by an ulp from run to run (measured
+    at spp 17: 2-9 pixels of a 164 x 175 crop; none with one thread). A count that is
+    a power of two up to ``MAX_PASS_SPP`` and a full multijitter grid keeps every
+    pixel inside one block: 1, 2, 4, 8, 16, 64, 256, 1024, 4096.
+    """
+    rows = math.isqrt(count)
+    full_grid = rows * math.ceil(count / rows) == count
+    return 0 < count <= MAX_PASS_SPP and count & (count - 1) == 0 and full_grid
+
+
+def sample_passes(spp: int) -> tuple[int, ...]:
+    """``spp`` split into reproducible sample counts (see :func:`_is_reproducible`),
+    largest first: 17 -> (16, 1), 20 -> (16, 4), 256 -> (256,). Their sum is spp."""
+    counts = [2**k for k in range(MAX_PASS_SPP.bit_length(), -1, -1) if _is_reproducible(2**k)]
+    passes, left = [], int(spp)
+    for count in counts:
+        while left >= count:
+            passes.append(count)
+            left -= count
+    return tuple(passes)
+
+
+def _render(mi_scene, scene, spp: int, stream: int) -> np.ndarray:
+    """(H, W, C) float32: the mean of :func:`sample_passes` renders of ``mi_scene``,
+    weighted by their counts and summed in float64 in a fixed order, so that the
+    result is the same bit for bit on every run. One pass (a reproducible spp) is
+    Mitsuba's image exactly."""
+    import mitsuba as mi
+
+    total = None
+    for part, count in enumerate(sample_passes(spp)):
+        image = count * np.array(mi.render(mi_scene, spp=count, seed=_seed(scene, stream, part)), dtype=np.float64)
+        total = image if total is None else total + image
+    return (total / spp).astype(np.float32)
 
 
 def render_background(scene, *, variant: str) -> np.ndarray:
@@ -501,8 +554,7 @@ def render_background(scene, *, variant: str) -> np.ndarray:
     import mitsuba as mi
 
     spp = scene.render.spp
-    full = mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp))
-    return np.array(mi.render(full, spp=spp, seed=_seed(scene, 0)), dtype=np.float32)
+    return _render(mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp)), scene, spp, 0)
 
 
 def render_view(scene, index: int, *, variant: str,
@@ -513,7 +565,8 @@ def render_view(scene, index: int, *, variant: str,
     The board's footprint (:func:`board_footprint`) is rendered at the scene's spp and
     pasted into ``background`` (from :func:`render_background`); without one the whole
     frame is rendered with the board. Either way every pixel has the same scene and
-    sampling: a crop changes only which random numbers a pixel gets.
+    sampling: a crop changes only which random numbers a pixel gets. The result is
+    the same bit for bit on every run, at any spp (see :func:`sample_passes`).
     """
     import mitsuba as mi
 
@@ -521,14 +574,13 @@ def render_view(scene, index: int, *, variant: str,
     pose = scene.poses[index]
     if background is None:
         full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp))
-        return np.array(mi.render(full, spp=spp, seed=_seed(scene, 2 * index + 2)), dtype=np.float32), None
+        return _render(full, scene, spp, 2 * index + 2), None
     crop = board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
     image = np.array(background, dtype=np.float32, copy=True)
     if crop is not None:
         part = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp, crop=crop))
         x, y, w, h = crop
-        image[y:y + h, x:x + w] = np.array(mi.render(part, spp=spp, seed=_seed(scene, 2 * index + 2)),
-                                           dtype=np.float32)
+        image[y:y + h, x:x + w] = _render(part, scene, spp, 2 * index + 2)
     return image, crop
 
 
@@ -630,7 +682,7 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
             "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
-            "spp": scene.render.spp, "variant": variant})
+            "spp": scene.render.spp, "passes": sample_passes(scene.render.spp), "variant": variant})
         done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
         if progress:
             where = "no board in the image" if crop is None else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})"
