@@ -455,6 +455,77 @@ def test_render_scene_outputs_truth_and_resume(variant, tmp_path):
 
 
 
+def test_resume_verifies_what_it_keeps(variant, tmp_path, capsys):
+    """Issue 9 item 3: a truncated PNG was "kept from an earlier run" (then
+    contact_sheet crashed on every rerun) and a zero-byte EXR was kept silently.
+    Resume keeps a file only with the size and SHA-256 in the view's record and when
+    it decodes; anything else is rendered again, with one line saying why."""
+    scene = _tiny()
+    out = tmp_path / "set"
+    render.render_scene(scene, out, progress=False)
+    good = {name: (out / name).read_bytes() for name in ("view_000.exr", "view_001.png")}
+    with open(out / "view_001.png", "r+b") as f:
+        f.truncate(1000)
+    (out / "view_000.exr").write_bytes(b"")
+    capsys.readouterr()
+    again = render.render_scene(scene, out, progress=False)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["view_000: rendering again: view_000.exr has 0 bytes, the record says "
+                     f"{len(good['view_000.exr'])}",
+                     f"view_001: rendering again: view_001.png has 1000 bytes, the record says "
+                     f"{len(good['view_001.png'])}"]
+    assert [v.resumed for v in again.views] == [False, False]
+    for name, data in good.items():  # the same pixels again, bit for bit
+        assert (out / name).read_bytes() == data
+    # same size, one byte changed: the hash tells
+    data = bytearray(good["view_001.png"])
+    data[-20] ^= 0xFF
+    (out / "view_001.png").write_bytes(bytes(data))
+    third = render.render_scene(scene, out, progress=False)
+    assert capsys.readouterr().err.strip() == "view_001: rendering again: view_001.png does not match the recorded SHA-256"
+    assert [v.resumed for v in third.views] == [True, False]
+    assert cv2.imread(str(out / "contact_sheet.png")) is not None
+
+
+def test_cache_key_follows_everything_that_decides_the_pixels(variant, tmp_path, monkeypatch):
+    """Issue 10 item 10: the key no longer rests on bumping RENDER_VERSION by hand. It
+    changes with each scene field, each version (spherecat, Mitsuba, Dr.Jit) and the
+    render and sensor source, and with nothing else."""
+    import drjit as dr
+
+    import spherecat
+
+    assert not hasattr(render, "RENDER_VERSION")
+    scene = _tiny()
+    base = render.view_hash(scene, 0, variant)
+    assert render.view_hash(_tiny(), 0, variant) == base
+    assert render.view_hash(dataclasses.replace(scene, name="other"), 0, variant) == base
+    changed = [
+        _tiny(**{"camera.fx": 651.0}), _tiny(**{"mirror.radius": 49.0}), _tiny(**{"board.border": 2.0}),
+        dataclasses.replace(scene, seed=6), dataclasses.replace(scene, poses=scene.poses[::-1]),
+        dataclasses.replace(scene, render=dataclasses.replace(scene.render, margin_px=3)),
+        dataclasses.replace(scene, sensor=dataclasses.replace(scene.sensor, read_noise=1.0)),
+    ]
+    keys = {render.view_hash(s, 0, variant) for s in changed}
+    assert len(keys) == len(changed) and base not in keys
+    assert render.view_hash(scene, 1, variant) != base
+    for module in (spherecat, mi, dr):
+        with monkeypatch.context() as m:
+            m.setattr(module, "__version__", module.__version__ + ".1")
+            assert render.view_hash(scene, 0, variant) != base
+    copies = []
+    for path in render.SOURCES:
+        copies.append(tmp_path / path.name)
+        copies[-1].write_bytes(path.read_bytes())
+    monkeypatch.setattr(render, "SOURCES", tuple(copies))
+    assert render.view_hash(scene, 0, variant) == base
+    for copy in copies:
+        original = copy.read_bytes()
+        copy.write_bytes(original + b"# one more byte\n")
+        assert render.view_hash(scene, 0, variant) != base
+        copy.write_bytes(original)
+
+
 _KILLER = """
 import os, signal, sys
 from spherecat.render import render

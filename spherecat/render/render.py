@@ -3,8 +3,10 @@
 ``spherecat render SCENE --out DIR`` renders every view of a scene file into DIR
 (layout in :mod:`spherecat.render.truth`): per view a camera-model PNG, the linear EXR and a
 record; then the contact sheet and truth.json. A killed run restarted with the same
-command keeps the views whose record matches (same scene content and settings) and
-renders the rest. Every file is written atomically.
+command keeps the views whose record matches (the cache key :func:`view_hash`) and
+whose files are intact (recorded size and SHA-256, and they decode), and renders the
+rest, one line saying why for each view it renders again. Every file is written
+atomically.
 
 World frame and units
 ---------------------
@@ -84,8 +86,6 @@ from spherecat.io import atomic
 from spherecat.render import llvm, truth
 from spherecat.render.sensor import apply_sensor, view_rng
 
-#: Bump when a change alters rendered pixels: finished views of older runs are redone.
-RENDER_VERSION = 1
 #: Largest sample count of one render pass (a Dr.Jit LLVM block is 16384 lanes).
 MAX_PASS_SPP = 4096
 #: The board's direct image is taken from its part at least this far in front of the
@@ -584,31 +584,100 @@ def render_view(scene, index: int, *, variant: str,
     return image, crop
 
 
+#: The source files whose code decides a view's pixels (scene content, plugins,
+#: sampling, the camera's sensor model); their bytes enter every view's cache key.
+SOURCES = (Path(__file__), Path(__file__).with_name("sensor.py"))
+
+
+def _source_digest() -> str:
+    digest = hashlib.sha256()
+    for path in SOURCES:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _versions(variant: str) -> dict:
+    """The versions of the code that renders: spherecat, Mitsuba, Dr.Jit, and the
+    libLLVM that Dr.Jit compiles with (llvm variants)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    versions = {"spherecat": spherecat.__version__, "mitsuba": mi.__version__, "drjit": dr.__version__}
+    if variant.startswith("llvm"):
+        versions["llvm"] = list(dr.detail.llvm_version())
+    return versions
+
+
 def view_hash(scene, index: int, variant: str) -> str:
-    """Hash of everything that determines view ``index``'s files."""
+    """The render cache key of view ``index``: a hash of everything that decides its
+    pixels, so a finished view is kept exactly when rendering it again would give the
+    same files.
+
+    - the scene's fields: camera (K, distortion, size), mirror, board, the view's pose,
+      seed and index, the ``[render]`` and ``[camera.sensor]`` settings;
+    - what the model derives from them and the renderer takes as input: the crop
+      window and the lamp (so a change in the model that moves them counts too);
+    - the variant and the versions of spherecat, Mitsuba, Dr.Jit and libLLVM;
+    - the bytes of the renderer's and the sensor model's source (:data:`SOURCES`).
+    """
     cam, mirror, board, pose = scene.camera, scene.mirror, scene.board, scene.poses[index]
+    lamp = None if scene.render.board_emitter else _lamp(scene, pose)
     content = {
-        "version": RENDER_VERSION, "spherecat": spherecat.__version__, "variant": variant,
         "camera": [cam.K.tolist(), cam.dist.tolist(), cam.width, cam.height],
         "mirror": [mirror.center.tolist(), mirror.radius],
         "board": [board.cols, board.rows, board.square, board.border],
         "pose": [pose.rvec.tolist(), pose.tvec.tolist()], "seed": scene.seed, "index": index,
         "render": dataclasses.asdict(scene.render), "sensor": dataclasses.asdict(scene.sensor),
+        "crop": board_footprint(scene.rig, board, pose, scene.render.margin_px),
+        "lamp": None if lamp is None else [lamp[0].tolist(), lamp[1]],
+        "variant": variant, "versions": _versions(variant), "source": _source_digest(),
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
-def _finished(out_dir: Path, index: int, digest: str) -> dict | None:
-    record_path = out_dir / truth.record_name(index)
+def _file_record(path: Path) -> dict:
+    """What a view's record keeps of one of its files: size (bytes) and SHA-256."""
+    data = path.read_bytes()
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _decodes(path: Path, shape: tuple[int, int]) -> bool:
+    """True when the PNG or EXR at ``path`` decodes to an image of ``shape`` (H, W)."""
     try:
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        image = atomic.read_exr(path) if path.suffix == ".exr" else cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except ValueError:
+        return False
+    return image is not None and image.shape[:2] == shape
+
+
+def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int]) -> tuple[dict | None, str | None]:
+    """(record, None) when view ``index`` is finished and intact in ``out_dir``: its
+    record matches ``digest`` and each of its files has the recorded size and
+    SHA-256 and decodes to an image of ``shape``. Otherwise (None, why), where why is
+    None when there is nothing of the view yet."""
+    try:
+        record = json.loads((out_dir / truth.record_name(index)).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None, None
     except (OSError, ValueError):
-        return None
+        return None, "its record is unreadable"
     if not isinstance(record, dict) or record.get("hash") != digest:
-        return None
-    if not (out_dir / truth.image_name(index)).is_file() or not (out_dir / truth.exr_name(index)).is_file():
-        return None
-    return record
+        return None, "its record is from other settings or other code"
+    files = record.get("files")
+    for name in (truth.image_name(index), truth.exr_name(index)):
+        path = out_dir / name
+        expected = files.get(name) if isinstance(files, dict) else None
+        if expected is None:
+            return None, f"{name} has no recorded size and hash"
+        if not path.is_file():
+            return None, f"{name} is missing"
+        if path.stat().st_size != expected.get("bytes"):
+            return None, f"{name} has {path.stat().st_size} bytes, the record says {expected.get('bytes')}"
+        if _file_record(path)["sha256"] != expected.get("sha256"):
+            return None, f"{name} does not match the recorded SHA-256"
+        if not _decodes(path, shape):
+            return None, f"{name} does not decode to a {shape[1]}x{shape[0]} image"
+    return record, None
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], tile_width: int = 320) -> np.ndarray:
@@ -637,10 +706,12 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     """Render ``scene``'s views into ``out_dir`` (created if needed), resuming.
 
     ``views`` selects view indices (default: all); truth.json and the contact sheet then
-    cover the selected views. A view whose record matches its hash (scene content,
-    settings, variant) and whose PNG and EXR exist is kept; temporary files left by a
-    killed run are removed. With ``progress``, a tqdm bar and one line per view (time,
-    crop) go to stderr. One run per folder at a time.
+    cover the selected views. A view whose record matches its cache key
+    (:func:`view_hash`) and whose PNG and EXR are intact is kept; any other view is
+    rendered, with one line on stderr saying why when something of it was there
+    (progress or not). Temporary files left by a killed run are removed. With
+    ``progress``, a tqdm bar and one line per view (time, crop) go to stderr. One run
+    per folder at a time.
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -658,9 +729,12 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     done: list[ViewRender] = []
     background, background_time = None, 0.0
     bar = tqdm(indices, desc=f"render {scene.name}", unit="view", disable=not progress, file=sys.stderr)
+    shape = (scene.camera.height, scene.camera.width)
     for i in bar:
         digest = view_hash(scene, i, variant)
-        record = _finished(out_dir, i, digest)
+        record, why = _kept_record(out_dir, i, digest, shape)
+        if why is not None:
+            tqdm.write(f"{truth.view_id(i)}: rendering again: {why}", file=sys.stderr)
         if record is not None:
             crop = tuple(record["crop"]) if record.get("crop") else None
             done.append(ViewRender(i, truth.view_id(i), float(record["time_s"]), crop, True))
@@ -677,11 +751,11 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
         dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
-        atomic.write_exr(out_dir / truth.exr_name(i), image)
-        atomic.write_png(out_dir / truth.image_name(i), dn)
+        files = {path.name: _file_record(path) for path in (atomic.write_exr(out_dir / truth.exr_name(i), image),
+                                                            atomic.write_png(out_dir / truth.image_name(i), dn))}
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
-            "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
+            "id": truth.view_id(i), "hash": digest, "files": files, "time_s": elapsed, "crop": crop,
             "spp": scene.render.spp, "passes": sample_passes(scene.render.spp), "variant": variant})
         done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
         if progress:

@@ -4,9 +4,11 @@ A rendered set DIR holds, per view i (id ``view_{i:03d}``)::
 
     view_000.png    the camera-model image (8- or 16-bit grey)
     view_000.exr    the linear render (float32 RGB)
-    view_000.json   the view's record, written last: the hash of everything that
-                    determines its pixels, its render time and crop; a view is
-                    finished when this record matches and both images exist
+    view_000.json   the view's record, written last: the cache key (hash of
+                    everything that determines its pixels), each image's size in
+                    bytes and SHA-256, render time, crop, spp and its passes; a
+                    view is finished when the key matches and both images have the
+                    recorded size and hash and decode
 
 and, for the whole set, ``contact_sheet.png`` and ``truth.json``, written after all
 views. truth.json::
