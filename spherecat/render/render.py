@@ -665,19 +665,27 @@ def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int])
         return None, "its record is from other settings or other code"
     files = record.get("files")
     for name in (truth.image_name(index), truth.exr_name(index)):
-        path = out_dir / name
-        expected = files.get(name) if isinstance(files, dict) else None
-        if expected is None:
-            return None, f"{name} has no recorded size and hash"
-        if not path.is_file():
-            return None, f"{name} is missing"
-        if path.stat().st_size != expected.get("bytes"):
-            return None, f"{name} has {path.stat().st_size} bytes, the record says {expected.get('bytes')}"
-        if _file_record(path)["sha256"] != expected.get("sha256"):
-            return None, f"{name} does not match the recorded SHA-256"
-        if not _decodes(path, shape):
-            return None, f"{name} does not decode to a {shape[1]}x{shape[0]} image"
+        problem = _file_problem(out_dir / name, files.get(name) if isinstance(files, dict) else None, shape)
+        if problem is not None:
+            return None, f"{name} {problem}"
     return record, None
+
+
+def _file_problem(path: Path, expected, shape: tuple[int, int]) -> str | None:
+    """What is wrong with a view's file against its record entry ``expected``
+    (:func:`_file_record`), or None when it has the recorded size and SHA-256 and
+    decodes to an image of ``shape`` (H, W)."""
+    if not isinstance(expected, dict):
+        return "has no recorded size and hash"
+    if not path.is_file():
+        return "is missing"
+    if path.stat().st_size != expected.get("bytes"):
+        return f"has {path.stat().st_size} bytes, the record says {expected.get('bytes')}"
+    if _file_record(path)["sha256"] != expected.get("sha256"):
+        return "does not match the recorded SHA-256"
+    if not _decodes(path, shape):
+        return f"does not decode to a {shape[1]}x{shape[0]} image"
+    return None
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], tile_width: int = 320) -> np.ndarray:

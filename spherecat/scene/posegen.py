@@ -58,7 +58,8 @@ Constraints (all must hold):
   of the mirror; the ball lies inside the cone too, so the board cannot touch the
   mirror. The test is exact: the outline's radial projection onto the unit sphere is a
   spherical polygon, and its angular distance from ``ĉ`` (zero if the axis ray meets
-  the board) must exceed the widened limb angle;
+  the board) must exceed the widened limb angle. It is stricter than the truth's rule
+  for one corner, :func:`board_blocks_reflection` (which explicit poses must meet);
 - the printed face looks at the mirror: ``(S_k - X_k) · (-R[:, 2]) > 0`` for every
   point above. The board is planar, so a reflection path S_k -> X_k then meets the board
   only at X_k: the board cannot block its own reflection paths;
