@@ -23,7 +23,7 @@ import spherecat as sc
 from spherecat.io import atomic
 from spherecat.render import truth
 from spherecat.scene.scenefile import SceneError, load_scene, scene_from_dict
-from spherecat.scene.posegen import Pose
+from spherecat.scene.posegen import Pose, board_blocks_reflection
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -130,6 +130,17 @@ def test_explicit_pose_hiding_the_mirror_is_rejected_at_load(tmp_path):
     on_plane = S[:, :2] * (100.0 / S[:, 2:3])
     lo, hi = quick.board.outline[:, :2].min(axis=0), quick.board.outline[:, :2].max(axis=0)
     assert np.all((on_plane >= lo) & (on_plane <= hi))
+
+
+@pytest.mark.parametrize("name", ["quick", "paper", "offaxis", "far_small"])
+def test_generated_poses_meet_the_truths_rule(name):
+    """The generator's cone test keeps the whole board out of the camera's view of the
+    mirror, so no generated corner is hidden by its board: the truth's rule never
+    removes a corner of a generated view."""
+    scene = load_scene(SCENES / f"{name}.toml")
+    for pose in scene.poses:
+        S = scene.rig.project(pose.transform(scene.board.points)).reflection
+        assert not board_blocks_reflection(scene.board, pose, S).any()
 
 
 def test_load_truth_errors_name_file_and_field(tmp_path):
