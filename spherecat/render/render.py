@@ -302,8 +302,9 @@ def direct_pixels(camera, board, pose, n: int = 4 * FOOTPRINT_SAMPLES) -> np.nda
     (outline, border included) and by the frame's edge, so its box is spanned by
     (a) the edges, clipped to z >= DIRECT_NEAR_MM, sampled ``n`` times each, kept
     where the lens images them one-to-one (``Camera.in_domain``) and inside the
-    image, and (b) the points of the frame's edge whose rays meet the board. The lens
-    is taken to be one-to-one over the whole frame (as the renderer's sensor is).
+    image, and (b) the points of the frame's edge whose rays meet the board. This
+    assumes the frame lies inside the lens's fold (true of every scene in scenes/;
+    beyond the fold the sensor has no rays, so no pixel there shows anything).
     Occlusion by the mirror is ignored: the box may be larger than the visible part,
     never smaller.
     """
