@@ -20,6 +20,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import mitsuba as mi
@@ -32,6 +33,8 @@ from spherecat.io import atomic, images
 from spherecat.render import llvm, render, truth
 from spherecat.scene.scenefile import load_scene, scene_from_dict
 from spherecat.model.poses import Pose
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 def _scene(**changes):
@@ -157,6 +160,81 @@ def test_geometry_reflected_rays_pass_through_corners(variant, scene):
     assert worst_board < 1e-3
 
 
+def _mitsuba_sees(mi_scene, scene, vt):
+    """(N,) bool per corner, by Mitsuba's own ray tracing of the whole scene: the ray
+    through corners_px first meets the mirror, and its reflection at Mitsuba's hit
+    first meets the board within 1e-3 mm of the corner (NaN pixels: False)."""
+    center, n = scene.mirror.center, len(vt.corners_px)
+    finite = np.all(np.isfinite(vt.corners_px), axis=-1)
+    d, _ = scene.camera.unproject(np.where(finite[:, None], vt.corners_px, scene.camera.K[:2, 2]))
+    origin = np.broadcast_to(-center, (n, 3))
+    si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                                         mi.Vector3f(*d.T.astype(np.float32))))
+    hit = np.array(si.p, dtype=np.float64).T
+    normal = np.array(si.n, dtype=np.float64).T
+    on_mirror = np.array(si.is_valid()) & (np.abs(np.linalg.norm(hit, axis=-1) - scene.mirror.radius) < 1e-3)
+    reflected = d - 2.0 * np.sum(d * normal, axis=-1, keepdims=True) * normal
+    reflected /= np.linalg.norm(reflected, axis=-1, keepdims=True)
+    start = hit + reflected * 1.0
+    si2 = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*start.T.astype(np.float32)),
+                                          mi.Vector3f(*reflected.T.astype(np.float32))))
+    landed = np.linalg.norm(np.array(si2.p, dtype=np.float64).T - (vt.corners_cam - center), axis=-1)
+    return finite & on_mirror & np.array(si2.is_valid()) & (landed < 1e-3)
+
+
+@pytest.mark.parametrize("tvec, n_visible", [([0.0, 0.0, 100.0], 0), ([0.0, 40.0, 100.0], 11)])
+def test_truth_of_a_board_hiding_the_mirror_matches_mitsuba(variant, tvec, n_visible):
+    """Issue 9 item 1: quick.toml with a board between the camera and the mirror (all
+    its corners have a reflection, status VISIBLE). Every corner's visibility in the
+    truth is what Mitsuba's ray tracing of the whole scene finds: none for the
+    issue's pose (the old truth said 54 of 54), some for a board half across the view."""
+    quick = load_scene(SCENES / "quick.toml")
+    pose = Pose([0.0, 0.0, 0.0], tvec)
+    scene = dataclasses.replace(quick, poses=(pose,))
+    vt = truth.view_truth(scene.rig, scene.board, pose, 0)
+    assert np.all(np.asarray(scene.rig.project(vt.corners_cam).status) == 0)
+    mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
+    seen = _mitsuba_sees(mi_scene, scene, vt)
+    np.testing.assert_array_equal(vt.visible, seen)
+    assert vt.visible.sum() == n_visible
+
+
+# ------------------------------------------------------------- samples per pixel
+
+
+def test_sample_passes_are_counts_mitsuba_keeps(variant):
+    """Issue 9 item 11: ``spp = 17`` was recorded as 17 while multijitter rendered 20.
+    Every pass count is one that Mitsuba's multijitter sampler keeps as it is (its own
+    sample_count()), the passes add up to spp exactly, and the reproducible counts are
+    exactly the powers of two that Mitsuba keeps."""
+    level = mi.log_level()
+    mi.set_log_level(mi.LogLevel.Error)
+    try:
+        kept = {c for c in (2**k for k in range(13))
+                if mi.load_dict({"type": "multijitter", "sample_count": c}).sample_count() == c}
+        assert mi.load_dict({"type": "multijitter", "sample_count": 17}).sample_count() == 20
+    finally:
+        mi.set_log_level(level)
+    assert set(render.sample_passes(8191)) == kept
+    for spp in range(1, 300):
+        passes = render.sample_passes(spp)
+        assert sum(passes) == spp and set(passes) <= kept and list(passes) == sorted(passes, reverse=True)
+    assert render.sample_passes(17) == (16, 1) and render.sample_passes(256) == (256,)
+
+
+def test_render_is_bit_reproducible_at_spp_17(variant):
+    """Issue 9 item 11: two renders at spp 17 differed in 5-10 pixels per view (Dr.Jit
+    threads adding the partial sums of a pixel whose 20 samples straddle two blocks,
+    in either order). Two full-frame renders of a quick view at spp 17 are now equal
+    bit for bit (old code: 50 of 921600 values differed over three renders)."""
+    quick = load_scene(SCENES / "quick.toml")
+    scene = dataclasses.replace(quick, render=dataclasses.replace(quick.render, spp=17), poses=quick.poses[:1])
+    first, _ = render.render_view(scene, 0, variant=variant)
+    assert first.mean() > 0.05
+    again, _ = render.render_view(scene, 0, variant=variant)
+    np.testing.assert_array_equal(again, first)
+
+
 # ------------------------------------------------------------------------ photometry
 
 
@@ -221,7 +299,6 @@ def test_photometry_corners_match_truth(variant, scene):
     errors = []
     for index in (0, 1):
         pose = hq.poses[index]
-        assert not render.board_directly_visible(hq, pose)
         black = np.zeros((hq.camera.height, hq.camera.width, 3), np.float32)
         image, crop = render.render_view(hq, index, variant=variant, background=black)
         grey = image[:, :, 1].astype(np.float64)
@@ -270,7 +347,6 @@ def test_background_is_each_view_outside_its_crop(variant):
     scene = _tiny()
     background = render.render_background(scene, variant=variant)
     for pose in scene.poses:
-        assert not render.board_directly_visible(scene, pose)
         full = np.array(mi.render(mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=16)),
                                   spp=16, seed=9))
         x, y, w, h = render.board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
@@ -280,19 +356,43 @@ def test_background_is_each_view_outside_its_crop(variant):
         assert abs(diff.mean()) < 1e-4 and np.abs(diff).max() < 0.02
 
 
-def test_directly_visible_board_gets_its_own_context(variant):
-    """A board between the camera and the mirror, seen directly in the image corner:
-    detected, and rendered there instead of the background."""
-    scene = _tiny()
+def _first_hit_is_board(scene, pose, variant):
+    """(H, W) bool: Mitsuba's ray through the pixel centre first meets the board (a hit
+    that is not on the sphere of the mirror)."""
+    cam = scene.camera
+    mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    d, _ = cam.unproject(np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64))
+    origin = np.broadcast_to(-scene.mirror.center, d.shape)
+    si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                                         mi.Vector3f(*d.T.astype(np.float32))))
+    hit = np.array(si.p, dtype=np.float64).T
+    board = np.array(si.is_valid()) & (np.linalg.norm(hit, axis=-1) > scene.mirror.radius + 1e-2)
+    return board.reshape(cam.height, cam.width)
+
+
+def test_crop_reproduces_full_frame_pixels(variant):
+    """Issue 9 item 1, side observation: a board seen directly (between the camera and
+    the mirror, in the image corner) was uniform grey inside the crop and a noisy
+    checker outside it (4 spp there). A view assembled from its crop and the
+    background must show what a full-frame render shows: over the pixels where
+    Mitsuba's ray tracing sees the board directly, and over all others, the variance
+    of (view - full render) equals that of (full render - full render, other seed)."""
+    scene = _tiny(**{"render.spp": 16})
     R = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # printed face to the mirror
-    pose_in_view = Pose.from_matrix(R, [-218.0, -49.0, 150.0])  # covers u < 80, v < 80
-    near = dataclasses.replace(scene, poses=(pose_in_view,))
-    assert render.board_directly_visible(near, pose_in_view)
-    background = render.render_background(near, variant=variant)
-    image, _ = render.render_view(near, 0, variant=variant, background=background)
-    corner = np.abs(image[2:50, 2:50] - background[2:50, 2:50])
-    assert corner.mean() > 0.1
-    assert np.abs(image[-40:, -40:] - background[-40:, -40:]).mean() < 0.01
+    pose = Pose.from_matrix(R, [-218.0, -49.0, 150.0])  # covers u < 80, v < 80
+    near = dataclasses.replace(scene, poses=(pose,))
+    direct = _first_hit_is_board(near, pose, variant)
+    assert direct.sum() > 2000
+    image, crop = render.render_view(near, 0, variant=variant, background=render.render_background(near, variant=variant))
+    x, y, w, h = crop
+    assert direct[:y].sum() == direct[y + h:].sum() == direct[:, :x].sum() == direct[:, x + w:].sum() == 0
+    full = [np.array(mi.render(mi.load_dict(render.scene_dict(near, pose, variant=variant, spp=16)), spp=16,
+                               seed=seed))[:, :, 1] for seed in (101, 202)]
+    for region in (direct, ~direct):
+        ratio = np.var((image[:, :, 1] - full[0])[region]) / np.var((full[1] - full[0])[region])
+        assert 0.8 < ratio < 1.25, ratio
+        assert abs(np.mean((image[:, :, 1] - full[0])[region])) < 3e-3
 
 
 # -------------------------------------------------------------- outputs and resume
@@ -353,6 +453,77 @@ def test_render_scene_outputs_truth_and_resume(variant, tmp_path):
         for name in (truth.image_name(i), truth.exr_name(i), truth.record_name(i)):
             assert after[name] == before[name]
 
+
+
+def test_resume_verifies_what_it_keeps(variant, tmp_path, capsys):
+    """Issue 9 item 3: a truncated PNG was "kept from an earlier run" (then
+    contact_sheet crashed on every rerun) and a zero-byte EXR was kept silently.
+    Resume keeps a file only with the size and SHA-256 in the view's record and when
+    it decodes; anything else is rendered again, with one line saying why."""
+    scene = _tiny()
+    out = tmp_path / "set"
+    render.render_scene(scene, out, progress=False)
+    good = {name: (out / name).read_bytes() for name in ("view_000.exr", "view_001.png")}
+    with open(out / "view_001.png", "r+b") as f:
+        f.truncate(1000)
+    (out / "view_000.exr").write_bytes(b"")
+    capsys.readouterr()
+    again = render.render_scene(scene, out, progress=False)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["view_000: rendering again: view_000.exr has 0 bytes, the record says "
+                     f"{len(good['view_000.exr'])}",
+                     f"view_001: rendering again: view_001.png has 1000 bytes, the record says "
+                     f"{len(good['view_001.png'])}"]
+    assert [v.resumed for v in again.views] == [False, False]
+    for name, data in good.items():  # the same pixels again, bit for bit
+        assert (out / name).read_bytes() == data
+    # same size, one byte changed: the hash tells
+    data = bytearray(good["view_001.png"])
+    data[-20] ^= 0xFF
+    (out / "view_001.png").write_bytes(bytes(data))
+    third = render.render_scene(scene, out, progress=False)
+    assert capsys.readouterr().err.strip() == "view_001: rendering again: view_001.png does not match the recorded SHA-256"
+    assert [v.resumed for v in third.views] == [True, False]
+    assert cv2.imread(str(out / "contact_sheet.png")) is not None
+
+
+def test_cache_key_follows_everything_that_decides_the_pixels(variant, tmp_path, monkeypatch):
+    """Issue 10 item 10: the key no longer rests on bumping RENDER_VERSION by hand. It
+    changes with each scene field, each version (spherecat, Mitsuba, Dr.Jit) and the
+    render and sensor source, and with nothing else."""
+    import drjit as dr
+
+    import spherecat
+
+    assert not hasattr(render, "RENDER_VERSION")
+    scene = _tiny()
+    base = render.view_hash(scene, 0, variant)
+    assert render.view_hash(_tiny(), 0, variant) == base
+    assert render.view_hash(dataclasses.replace(scene, name="other"), 0, variant) == base
+    changed = [
+        _tiny(**{"camera.fx": 651.0}), _tiny(**{"mirror.radius": 49.0}), _tiny(**{"board.border": 2.0}),
+        dataclasses.replace(scene, seed=6), dataclasses.replace(scene, poses=scene.poses[::-1]),
+        dataclasses.replace(scene, render=dataclasses.replace(scene.render, margin_px=3)),
+        dataclasses.replace(scene, sensor=dataclasses.replace(scene.sensor, read_noise=1.0)),
+    ]
+    keys = {render.view_hash(s, 0, variant) for s in changed}
+    assert len(keys) == len(changed) and base not in keys
+    assert render.view_hash(scene, 1, variant) != base
+    for module in (spherecat, mi, dr):
+        with monkeypatch.context() as m:
+            m.setattr(module, "__version__", module.__version__ + ".1")
+            assert render.view_hash(scene, 0, variant) != base
+    copies = []
+    for path in render.SOURCES:
+        copies.append(tmp_path / path.name)
+        copies[-1].write_bytes(path.read_bytes())
+    monkeypatch.setattr(render, "SOURCES", tuple(copies))
+    assert render.view_hash(scene, 0, variant) == base
+    for copy in copies:
+        original = copy.read_bytes()
+        copy.write_bytes(original + b"# one more byte\n")
+        assert render.view_hash(scene, 0, variant) != base
+        copy.write_bytes(original)
 
 
 _KILLER = """

@@ -435,7 +435,6 @@ def test_memory_estimate_bounds_the_texture_and_sensor_buffers():
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert peak <= scenefile.PIXEL_BYTES * 640 * 480
-    assert scenefile.BACKGROUND_SPP == render.BACKGROUND_SPP
 
 
 def test_the_rig_is_derived_from_camera_and_mirror(quick_data):

@@ -3,8 +3,10 @@
 ``spherecat render SCENE --out DIR`` renders every view of a scene file into DIR
 (layout in :mod:`spherecat.render.truth`): per view a camera-model PNG, the linear EXR and a
 record; then the contact sheet and truth.json. A killed run restarted with the same
-command keeps the views whose record matches (same scene content and settings) and
-renders the rest. Every file is written atomically.
+command keeps the views whose record matches (the cache key :func:`view_hash`) and
+whose files are intact (recorded size and SHA-256, and they decode), and renders the
+rest, one line saying why for each view it renders again. Every file is written
+atomically.
 
 World frame and units
 ---------------------
@@ -25,7 +27,10 @@ Geometry (exact to well under 0.005 px)
   weighs what Mitsuba's ``direct`` integrator returns along that line (the board lit by
   one emitter sample, or the environment: no caustic paths, so no fireflies).
 - Box reconstruction filter and a multijitter sampler: a pixel is the area average of
-  the scene, with stratified samples.
+  the scene, with stratified samples. The scene's spp is rendered as passes of counts
+  that multijitter keeps and that render the same bit for bit on every run (17 =
+  16 + 1; see :func:`sample_passes`): exactly spp samples, and reproducible renders
+  (multijitter alone turns 17 into 20, whose sums vary by an ulp between runs).
 - scalar_rgb (no usable LLVM) cannot run Python plugins at speed; it renders with the
   built-in ``perspective`` sensor and ``path`` integrator (max depth 3). That needs
   fx = fy, no skew and no distortion (otherwise the Python sensor is used, very slowly)
@@ -50,11 +55,14 @@ pattern (facing the mirror) in a black world: the exact geometry reference.
 
 Speed
 -----
-Only the board's footprint is rendered at the scene's spp: the forward projection of
-the board (border included) plus ``render.margin_px``, as a film crop window. Outside
-it a view is the scene without the board (mirror and environment), rendered once per
-run at ``BACKGROUND_SPP``; a view whose board the camera also sees directly gets its
-own full-frame pass at ``CONTEXT_SPP`` instead.
+Only the board's footprint is rendered per view: the box holding the board's mirror
+image (its forward projection) and its direct image (where the camera sees the board
+itself), plus ``render.margin_px``, as a film crop window. Outside it a view is the
+scene without the board (mirror and environment), rendered once per run. Both are
+rendered at the scene's spp, so a crop never changes what a pixel shows, only which
+random numbers it gets. (It used to: a directly seen board was rendered at 4 spp
+outside the crop and at the scene's spp inside, a noisy checker next to a smooth
+one.)
 """
 
 from __future__ import annotations
@@ -76,19 +84,16 @@ from tqdm import tqdm
 import spherecat
 from spherecat.cli import command
 from spherecat.io import atomic
-from spherecat.io.images import write_exr, write_png
+from spherecat.io.images import read_exr, read_png, write_exr, write_png
 from spherecat.io.outputs import output_dir
 from spherecat.render import llvm, truth
 from spherecat.render.sensor import apply_sensor, view_rng
 
-#: Bump when a change alters rendered pixels: finished views of older runs are redone.
-RENDER_VERSION = 1
-#: Samples per pixel of the frame without the board, rendered once per run: the image
-#: outside every board crop.
-BACKGROUND_SPP = 16
-#: Samples per pixel of a view's own full-frame pass, used instead of the background
-#: when the camera sees the board directly.
-CONTEXT_SPP = 4
+#: Largest sample count of one render pass (a Dr.Jit LLVM block is 16384 lanes).
+MAX_PASS_SPP = 4096
+#: The board's direct image is taken from its part at least this far in front of the
+#: camera, mm (the part behind images nowhere; nearer, it images off the frame).
+DIRECT_NEAR_MM = 1e-3
 #: Diffuse reflectance of the white and black squares.
 WHITE = 0.8
 BLACK = 0.04
@@ -270,16 +275,73 @@ def board_samples(board, n: int = FOOTPRINT_SAMPLES) -> np.ndarray:
     return np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=-1)
 
 
-def board_footprint(rig, board, pose, margin_px: int) -> tuple[int, int, int, int] | None:
-    """Crop window (x, y, width, height), whole pixels, holding the board's mirror image.
+def _clip_in_front(polygon: np.ndarray, near: float) -> np.ndarray:
+    """The part of a convex planar polygon (V, 3), camera frame, with z >= ``near``
+    (Sutherland-Hodgman against one plane); (0, 3) when none of it is."""
+    out = []
+    for a, b in zip(polygon, np.roll(polygon, -1, axis=0)):
+        if a[2] >= near:
+            out.append(a)
+        if (a[2] >= near) != (b[2] >= near):
+            out.append(a + (near - a[2]) / (b[2] - a[2]) * (b - a))
+    return np.array(out).reshape(-1, 3)
 
-    The board (border included) is sampled on a grid and forward projected; the
-    bounding box of the valid pixels, grown by ``margin_px`` and clipped to the image.
-    None when no part of the board is visible in the mirror.
+
+def _frame_edge(camera) -> np.ndarray:
+    """(M, 2) points every half pixel along the image's outer edge (u = -0.5 or
+    W - 0.5, v = -0.5 or H - 0.5)."""
+    w, h = camera.width, camera.height
+    u = np.linspace(-0.5, w - 0.5, 2 * w + 1)
+    v = np.linspace(-0.5, h - 0.5, 2 * h + 1)
+    return np.concatenate([np.stack([u, np.full_like(u, e)], -1) for e in (-0.5, h - 0.5)]
+                          + [np.stack([np.full_like(v, e), v], -1) for e in (-0.5, w - 0.5)])
+
+
+def direct_pixels(camera, board, pose, n: int = 4 * FOOTPRINT_SAMPLES) -> np.ndarray:
+    """(M, 2) in-image pixels whose bounding box holds the board's direct image (the
+    camera looking at the board itself, not at its reflection) inside the frame.
+
+    The in-frame part of that image is bounded by the images of the board's edges
+    (outline, border included) and by the frame's edge, so its box is spanned by
+    (a) the edges, clipped to z >= DIRECT_NEAR_MM, sampled ``n`` times each, kept
+    where the lens images them one-to-one (``Camera.in_domain``) and inside the
+    image, and (b) the points of the frame's edge whose rays meet the board. This
+    assumes the frame lies inside the lens's fold (true of every scene in scenes/;
+    beyond the fold the sensor has no rays, so no pixel there shows anything).
+    Occlusion by the mirror is ignored: the box may be larger than the visible part,
+    never smaller.
+    """
+    polygon = _clip_in_front(pose.transform(board.outline), DIRECT_NEAR_MM)
+    s = np.linspace(0.0, 1.0, n, endpoint=False)[:, None, None]
+    edges = (polygon + s * (np.roll(polygon, -1, axis=0) - polygon)).reshape(-1, 3)
+    pixels = camera.project(edges[camera.in_domain(edges)])
+    rim = _frame_edge(camera)
+    d, valid = camera.unproject(rim)
+    normal, t = pose.R[:, 2], pose.tvec
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hit = ((t @ normal) / (d @ normal))[:, None] * d
+    local = (hit - t) @ pose.R
+    lo, hi = board.outline.min(axis=0), board.outline.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        meets = valid & (hit[:, 2] > 0) & np.all((local[:, :2] >= lo[:2]) & (local[:, :2] <= hi[:2]), axis=-1)
+    pixels = np.concatenate([pixels[camera.in_image(pixels)], rim[meets]])
+    return pixels
+
+
+def board_footprint(rig, board, pose, margin_px: int) -> tuple[int, int, int, int] | None:
+    """Crop window (x, y, width, height), whole pixels, holding every pixel where the
+    board appears: its mirror image and its direct image.
+
+    Mirror image: the board (border included) sampled on a grid and forward projected.
+    Direct image: the bounding box of :func:`direct_pixels`. The bounding box of both,
+    grown by ``margin_px`` and clipped to the image; None when the board appears
+    nowhere. Outside this window a view is the scene without the board (see
+    :func:`render_background`).
     """
     proj = rig.project(pose.transform(board_samples(board)))
     pixels = np.asarray(proj.pixels)[np.asarray(proj.valid, dtype=bool)]
-    pixels = pixels[np.all(np.isfinite(pixels), axis=-1)]
+    pixels = np.concatenate([pixels[np.all(np.isfinite(pixels), axis=-1)],
+                             direct_pixels(rig.camera, board, pose)])
     width, height = rig.camera.width, rig.camera.height
     if pixels.size == 0:
         return None
@@ -387,7 +449,7 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
             "sample_border": False}
     if crop is not None:
         film.update(crop_offset_x=crop[0], crop_offset_y=crop[1], crop_width=crop[2], crop_height=crop[3])
-    sampler = {"type": "multijitter", "sample_count": int(spp)}
+    sampler = {"type": "multijitter", "sample_count": sample_passes(spp)[0]}
     llvm_variant = variant.startswith("llvm")
     K, dist = cam.K, cam.dist
     if llvm_variant or not is_pinhole(cam):
@@ -435,93 +497,199 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
 # -------------------------------------------------------------------------- rendering
 
 
-def board_directly_visible(scene, pose) -> bool:
-    """True when the camera sees part of the board itself, not only its reflection:
-    a board sample in front of the camera, inside the image and not behind the mirror."""
-    points = pose.transform(board_samples(scene.board))
-    pixels = scene.camera.project(points)
-    seen = np.all(np.isfinite(pixels), axis=-1) & scene.camera.in_image(pixels) & (points[:, 2] > 0)
-    if not np.any(seen):
-        return False
-    # the segment from the camera centre to the point misses the ball, or reaches the
-    # point before the ball
-    c, r = np.asarray(scene.mirror.center), scene.mirror.radius
-    length = np.linalg.norm(points, axis=-1)
-    u = points / length[:, None]
-    along = u @ c
-    miss = along**2 - (c @ c - r * r)
-    near = along - np.sqrt(np.maximum(miss, 0.0))
-    clear = (miss <= 0) | (near <= 0) | (near >= length)
-    return bool(np.any(seen & clear))
+def _seed(scene, stream: int, part: int = 0) -> int:
+    """Mitsuba's seed for one render pass: ``stream`` numbers the frames of a run
+    (0 background, 2 i + 2 view i), ``part`` the pass (see :func:`sample_passes`)."""
+    if part == 0:
+        return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
+    return int(np.random.SeedSequence([int(scene.seed), int(stream), int(part)]).generate_state(1)[0])
 
 
-def _seed(scene, stream: int) -> int:
-    return (int(scene.seed) * 1_000_003 + int(stream)) % 2**31
+def _is_reproducible(count: int) -> bool:
+    """True for a sample count that renders bit for bit the same on every run.
+
+    Mitsuba's multijitter sampler lays ``n`` samples on a grid of ``floor(sqrt(n))``
+    rows by ``ceil(n / rows)`` columns and takes that many (17 -> 20, 32 -> 35, 128 ->
+    132). The LLVM backend runs a kernel in blocks of 16384 lanes on several threads,
+    and a pixel's samples are consecutive lanes added into the pixel with atomic adds:
+    when a pixel's samples straddle two blocks, two threads add their partial sums in
+    either order, and the float32 result differs by an ulp from run to run (measured
+    at spp 17: 2-9 pixels of a 164 x 175 crop; none with one thread). A count that is
+    a power of two up to ``MAX_PASS_SPP`` and a full multijitter grid keeps every
+    pixel inside one block: 1, 2, 4, 8, 16, 64, 256, 1024, 4096.
+    """
+    rows = math.isqrt(count)
+    full_grid = rows * math.ceil(count / rows) == count
+    return 0 < count <= MAX_PASS_SPP and count & (count - 1) == 0 and full_grid
 
 
-def render_background(scene, *, variant: str, spp: int = BACKGROUND_SPP) -> np.ndarray:
-    """(H, W, C) float32 linear frame without the board: the mirror and the environment
-    (black for an emissive board). Outside a view's crop this is that view's image,
-    unless the board is directly visible (see :func:`board_directly_visible`)."""
+def sample_passes(spp: int) -> tuple[int, ...]:
+    """``spp`` split into reproducible sample counts (see :func:`_is_reproducible`),
+    largest first: 17 -> (16, 1), 20 -> (16, 4), 256 -> (256,). Their sum is spp."""
+    counts = [2**k for k in range(MAX_PASS_SPP.bit_length(), -1, -1) if _is_reproducible(2**k)]
+    passes, left = [], int(spp)
+    for count in counts:
+        while left >= count:
+            passes.append(count)
+            left -= count
+    return tuple(passes)
+
+
+def _render(mi_scene, scene, spp: int, stream: int) -> np.ndarray:
+    """(H, W, C) float32: the mean of :func:`sample_passes` renders of ``mi_scene``,
+    weighted by their counts and summed in float64 in a fixed order, so that the
+    result is the same bit for bit on every run. One pass (a reproducible spp) is
+    Mitsuba's image exactly."""
     import mitsuba as mi
 
-    full = mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp))
-    return np.array(mi.render(full, spp=spp, seed=_seed(scene, 0)), dtype=np.float32)
+    total = None
+    for part, count in enumerate(sample_passes(spp)):
+        image = count * np.array(mi.render(mi_scene, spp=count, seed=_seed(scene, stream, part)), dtype=np.float64)
+        total = image if total is None else total + image
+    return (total / spp).astype(np.float32)
 
 
-def render_view(scene, index: int, *, variant: str, spp: int | None = None,
+def render_background(scene, *, variant: str) -> np.ndarray:
+    """(H, W, C) float32 linear frame without the board: the mirror and the environment
+    (black for an emissive board), at the scene's spp. Outside a view's
+    :func:`board_footprint` the board neither appears nor changes what a pixel sees
+    (the lamp lights only the board; the mirror is a delta BSDF), so there this is the
+    view's image, with the same sampling as inside the crop."""
+    import mitsuba as mi
+
+    spp = scene.render.spp
+    return _render(mi.load_dict(scene_dict(scene, None, variant=variant, spp=spp)), scene, spp, 0)
+
+
+def render_view(scene, index: int, *, variant: str,
                 background: np.ndarray | None = None) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
     """Render view ``index``: (H, W, C) float32 linear image (C = 3 for RGB variants,
     1 for mono), and the crop window used.
 
-    The board's footprint is rendered at ``spp`` (the scene's by default) and pasted into
-    ``background`` (from :func:`render_background`). Without one, or when the board is
-    directly visible, the rest of the frame is rendered for this view at CONTEXT_SPP.
+    The board's footprint (:func:`board_footprint`) is rendered at the scene's spp and
+    pasted into ``background`` (from :func:`render_background`); without one the whole
+    frame is rendered with the board. Either way every pixel has the same scene and
+    sampling: a crop changes only which random numbers a pixel gets. The result is
+    the same bit for bit on every run, at any spp (see :func:`sample_passes`).
     """
     import mitsuba as mi
 
-    spp = scene.render.spp if spp is None else int(spp)
+    spp = scene.render.spp
     pose = scene.poses[index]
+    if background is None:
+        full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp))
+        return _render(full, scene, spp, 2 * index + 2), None
     crop = board_footprint(scene.rig, scene.board, pose, scene.render.margin_px)
-    if background is None or board_directly_visible(scene, pose):
-        full = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=CONTEXT_SPP))
-        image = np.array(mi.render(full, spp=CONTEXT_SPP, seed=_seed(scene, 2 * index + 1)), dtype=np.float32)
-    else:
-        image = np.array(background, dtype=np.float32, copy=True)
+    image = np.array(background, dtype=np.float32, copy=True)
     if crop is not None:
         part = mi.load_dict(scene_dict(scene, pose, variant=variant, spp=spp, crop=crop))
         x, y, w, h = crop
-        image[y:y + h, x:x + w] = np.array(mi.render(part, spp=spp, seed=_seed(scene, 2 * index + 2)),
-                                           dtype=np.float32)
+        image[y:y + h, x:x + w] = _render(part, scene, spp, 2 * index + 2)
     return image, crop
 
 
+#: The source files whose code decides a view's pixels (scene content, plugins,
+#: sampling, the camera's sensor model); their bytes enter every view's cache key.
+SOURCES = (Path(__file__), Path(__file__).with_name("sensor.py"))
+
+
+def _source_digest() -> str:
+    digest = hashlib.sha256()
+    for path in SOURCES:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _versions(variant: str) -> dict:
+    """The versions of the code that renders: spherecat, Mitsuba, Dr.Jit, and the
+    libLLVM that Dr.Jit compiles with (llvm variants)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    versions = {"spherecat": spherecat.__version__, "mitsuba": mi.__version__, "drjit": dr.__version__}
+    if variant.startswith("llvm"):
+        versions["llvm"] = list(dr.detail.llvm_version())
+    return versions
+
+
 def view_hash(scene, index: int, variant: str) -> str:
-    """Hash of everything that determines view ``index``'s files."""
+    """The render cache key of view ``index``: a hash of everything that decides its
+    pixels, so a finished view is kept exactly when rendering it again would give the
+    same files.
+
+    - the scene's fields: camera (K, distortion, size), mirror, board, the view's pose,
+      seed and index, the ``[render]`` and ``[camera.sensor]`` settings;
+    - what the model derives from them and the renderer takes as input: the crop
+      window and the lamp (so a change in the model that moves them counts too);
+    - the variant and the versions of spherecat, Mitsuba, Dr.Jit and libLLVM;
+    - the bytes of the renderer's and the sensor model's source (:data:`SOURCES`).
+    """
     cam, mirror, board, pose = scene.camera, scene.mirror, scene.board, scene.poses[index]
+    lamp = None if scene.render.board_emitter else _lamp(scene, pose)
     content = {
-        "version": RENDER_VERSION, "spherecat": spherecat.__version__, "variant": variant,
         "camera": [cam.K.tolist(), cam.dist.tolist(), cam.width, cam.height],
         "mirror": [mirror.center.tolist(), mirror.radius],
         "board": [board.cols, board.rows, board.square, board.border],
         "pose": [pose.rvec.tolist(), pose.tvec.tolist()], "seed": scene.seed, "index": index,
         "render": dataclasses.asdict(scene.render), "sensor": dataclasses.asdict(scene.sensor),
-        "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
+        "crop": board_footprint(scene.rig, board, pose, scene.render.margin_px),
+        "lamp": None if lamp is None else [lamp[0].tolist(), lamp[1]],
+        "variant": variant, "versions": _versions(variant), "source": _source_digest(),
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
-def _finished(out_dir: Path, index: int, digest: str) -> dict | None:
-    record_path = out_dir / truth.record_name(index)
+def _file_record(path: Path) -> dict:
+    """What a view's record keeps of one of its files: size (bytes) and SHA-256."""
+    data = path.read_bytes()
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _decodes(path: Path, shape: tuple[int, int]) -> bool:
+    """True when the PNG or EXR at ``path`` decodes to an image of ``shape`` (H, W)."""
     try:
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        image = read_exr(path) if path.suffix == ".exr" else read_png(path)
+    except ValueError:
+        return False
+    return image.shape[:2] == shape
+
+
+def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int]) -> tuple[dict | None, str | None]:
+    """(record, None) when view ``index`` is finished and intact in ``out_dir``: its
+    record matches ``digest`` and each of its files has the recorded size and
+    SHA-256 and decodes to an image of ``shape``. Otherwise (None, why), where why is
+    None when there is nothing of the view yet."""
+    try:
+        record = json.loads((out_dir / truth.record_name(index)).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None, None
     except (OSError, ValueError):
-        return None
+        return None, "its record is unreadable"
     if not isinstance(record, dict) or record.get("hash") != digest:
-        return None
-    if not (out_dir / truth.image_name(index)).is_file() or not (out_dir / truth.exr_name(index)).is_file():
-        return None
-    return record
+        return None, "its record is from other settings or other code"
+    files = record.get("files")
+    for name in (truth.image_name(index), truth.exr_name(index)):
+        problem = _file_problem(out_dir / name, files.get(name) if isinstance(files, dict) else None, shape)
+        if problem is not None:
+            return None, f"{name} {problem}"
+    return record, None
+
+
+def _file_problem(path: Path, expected, shape: tuple[int, int]) -> str | None:
+    """What is wrong with a view's file against its record entry ``expected``
+    (:func:`_file_record`), or None when it has the recorded size and SHA-256 and
+    decodes to an image of ``shape`` (H, W)."""
+    if not isinstance(expected, dict):
+        return "has no recorded size and hash"
+    if not path.is_file():
+        return "is missing"
+    if path.stat().st_size != expected.get("bytes"):
+        return f"has {path.stat().st_size} bytes, the record says {expected.get('bytes')}"
+    if _file_record(path)["sha256"] != expected.get("sha256"):
+        return "does not match the recorded SHA-256"
+    if not _decodes(path, shape):
+        return f"does not decode to a {shape[1]}x{shape[0]} image"
+    return None
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], tile_width: int = 320) -> np.ndarray:
@@ -550,10 +718,12 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     """Render ``scene``'s views into ``out_dir`` (created if needed), resuming.
 
     ``views`` selects view indices (default: all); truth.json and the contact sheet then
-    cover the selected views. A view whose record matches its hash (scene content,
-    settings, variant) and whose PNG and EXR exist is kept; temporary files left by a
-    killed run are removed. With ``progress``, a tqdm bar and one line per view (time,
-    crop) go to stderr. One run per folder at a time.
+    cover the selected views. A view whose record matches its cache key
+    (:func:`view_hash`) and whose PNG and EXR are intact is kept; any other view is
+    rendered, with one line on stderr saying why when something of it was there
+    (progress or not). Temporary files left by a killed run are removed. With
+    ``progress``, a tqdm bar and one line per view (time, crop) go to stderr. One run
+    per folder at a time.
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -571,9 +741,12 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     done: list[ViewRender] = []
     background, background_time = None, 0.0
     bar = tqdm(indices, desc=f"render {scene.name}", unit="view", disable=not progress, file=sys.stderr)
+    shape = (scene.camera.height, scene.camera.width)
     for i in bar:
         digest = view_hash(scene, i, variant)
-        record = _finished(out_dir, i, digest)
+        record, why = _kept_record(out_dir, i, digest, shape)
+        if why is not None:
+            tqdm.write(f"{truth.view_id(i)}: rendering again: {why}", file=sys.stderr)
         if record is not None:
             crop = tuple(record["crop"]) if record.get("crop") else None
             done.append(ViewRender(i, truth.view_id(i), float(record["time_s"]), crop, True))
@@ -586,24 +759,23 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
             background_time = time.perf_counter() - t0
             if progress:
                 tqdm.write(f"background (the scene without the board): {background_time:.1f} s, "
-                           f"{BACKGROUND_SPP} spp", file=sys.stderr)
+                           f"{scene.render.spp} spp", file=sys.stderr)
         t0 = time.perf_counter()
         image, crop = render_view(scene, i, variant=variant, background=background)
         dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
-        write_exr(out_dir / truth.exr_name(i), image)
-        write_png(out_dir / truth.image_name(i), dn)
+        files = {path.name: _file_record(path) for path in (write_exr(out_dir / truth.exr_name(i), image),
+                                                            write_png(out_dir / truth.image_name(i), dn))}
         elapsed = time.perf_counter() - t0
         atomic.write_json(out_dir / truth.record_name(i), {
-            "id": truth.view_id(i), "hash": digest, "time_s": elapsed, "crop": crop,
-            "spp": scene.render.spp, "background_spp": BACKGROUND_SPP, "context_spp": CONTEXT_SPP,
-            "variant": variant})
+            "id": truth.view_id(i), "hash": digest, "files": files, "time_s": elapsed, "crop": crop,
+            "spp": scene.render.spp, "passes": sample_passes(scene.render.spp), "variant": variant})
         done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
         if progress:
             where = "no board in the image" if crop is None else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})"
             tqdm.write(f"{truth.view_id(i)}: {elapsed:.1f} s, {where}, {scene.render.spp} spp", file=sys.stderr)
     bar.close()
 
-    images = [cv2.imread(str(out_dir / truth.image_name(v.index)), cv2.IMREAD_UNCHANGED) for v in done]
+    images = [read_png(out_dir / truth.image_name(v.index)) for v in done]
     sheet_path = write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
     view_truths = [dataclasses.replace(truth.view_truth(scene.rig, scene.board, scene.poses[v.index], v.index),
                                        render_time_s=v.time_s) for v in done]

@@ -4,9 +4,11 @@ A rendered set DIR holds, per view i (id ``view_{i:03d}``)::
 
     view_000.png    the camera-model image (8- or 16-bit grey)
     view_000.exr    the linear render (float32 RGB)
-    view_000.json   the view's record, written last: the hash of everything that
-                    determines its pixels, its render time and crop; a view is
-                    finished when this record matches and both images exist
+    view_000.json   the view's record, written last: the cache key (hash of
+                    everything that determines its pixels), each image's size in
+                    bytes and SHA-256, render time, crop, spp and its passes; a
+                    view is finished when the key matches and both images have the
+                    recorded size and hash and decode
 
 and, for the whole set, ``contact_sheet.png`` and ``truth.json``, written after all
 views. truth.json::
@@ -24,7 +26,8 @@ views. truth.json::
 Units: mm, camera frame (OpenCV); pixels in OpenCV's convention (centres at integers).
 ``corners_cam`` are the board's inner corners in the camera frame, in board order
 (k = j*cols + i); ``corners_px`` is the model's forward projection of them (null where
-it has none); ``visible`` is status VISIBLE and inside the image.
+it has none); ``visible`` is status VISIBLE, inside the image and not hidden by the
+board itself (see :func:`view_truth`); a hidden corner keeps its pixel.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.model.poses import Pose
 from spherecat.scene.scenefile import name_problem
+from spherecat.scene.posegen import board_blocks_reflection
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"
@@ -112,10 +116,15 @@ class Truth:
 
 
 def view_truth(rig, board: Board, pose: Pose, index: int) -> ViewTruth:
-    """Ground truth of one view: the corners through the model's forward projection."""
+    """Ground truth of one view, from the whole scene: the corners through the model's
+    forward projection, visible where the reflection exists (status VISIBLE: the
+    mirror hides nothing on the path), images inside the image, and the board itself
+    does not stand between the camera and the reflection point
+    (:func:`spherecat.scene.posegen.board_blocks_reflection`)."""
     corners_cam = pose.transform(board.points)
     proj = rig.project(corners_cam)
-    visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool)
+    blocked = board_blocks_reflection(board, pose, proj.reflection)
+    visible = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool) & ~blocked
     return ViewTruth(
         id=view_id(index),
         image=image_name(index),

@@ -58,7 +58,8 @@ Constraints (all must hold):
   of the mirror; the ball lies inside the cone too, so the board cannot touch the
   mirror. The test is exact: the outline's radial projection onto the unit sphere is a
   spherical polygon, and its angular distance from ``ĉ`` (zero if the axis ray meets
-  the board) must exceed the widened limb angle;
+  the board) must exceed the widened limb angle. It is stricter than the truth's rule
+  for one corner, :func:`board_blocks_reflection` (which explicit poses must meet);
 - the printed face looks at the mirror: ``(S_k - X_k) · (-R[:, 2]) > 0`` for every
   point above. The board is planar, so a reflection path S_k -> X_k then meets the board
   only at X_k: the board cannot block its own reflection paths;
@@ -241,6 +242,39 @@ def _metrics(rig: Any, board: Board, R: np.ndarray, t: np.ndarray) -> dict[str, 
         "camera_distance": cam_dist,
         "canonical": R[:, 1, 1],
     }
+
+
+def board_blocks_reflection(board: Board, pose: Pose, reflection: Any) -> np.ndarray:
+    """(N,) bool: True where the board itself hides a reflection from the camera.
+
+    ``reflection`` (N, 3) holds the reflection points S (camera frame, mm; NaN where a
+    point has none, which gives False) of points X on the board placed by ``pose``.
+    The light path X -> S -> O (camera centre, the origin) must be free of every
+    object of the scene: the mirror, the board and nothing else (the lamp is a point).
+
+    - Mirror: a VISIBLE status means both segments leave the ball outwards at S
+      (``(S - c)·(O - S) > 0`` and ``(S - c)·(X - S) > 0``); a ball is convex, so
+      neither meets it again. This function does not repeat that test.
+    - Board, segment X -> S: the board is planar and X lies on it, so the segment
+      meets it only at X (unless it runs inside the plane, a grazing ray of zero
+      measure).
+    - Board, segment S -> O: blocked where it crosses the board's plane inside the
+      board's outline (white border included), ``board.outline``. The rendered
+      rectangle rounds the border to 1/64 square, which moves its edge by less than
+      square/128; a crossing closer than that to the edge is the only ambiguous case.
+    """
+    S = np.asarray(reflection, dtype=np.float64)
+    normal, t = pose.R[:, 2], pose.tvec
+    side_s = (S - t) @ normal
+    side_o = -(t @ normal)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        crosses = (side_s * side_o <= 0) & (side_s != side_o)
+        hit = S * (1.0 - side_s / (side_s - side_o))[..., None]
+    local = (hit - t) @ pose.R
+    lo, hi = board.outline.min(axis=0), board.outline.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        inside = np.all((local[..., :2] >= lo[:2]) & (local[..., :2] <= hi[:2]), axis=-1)
+    return crosses & inside
 
 
 def _failures(m: dict[str, np.ndarray], max_radial: float, min_edge_px: float) -> dict[str, np.ndarray]:

@@ -10,8 +10,8 @@ Every problem raises :class:`SceneError` (a ValueError) whose message reads
 missing required fields, wrong types (a bool is not a number, a float is not an
 integer, a string is never read as a number: nothing is coerced), wrong lengths,
 unknown keys (with a did-you-mean suggestion), values outside their sane range, a
-camera inside the mirror, explicit poses whose corners are not all visible, views
-that cannot be generated, and scenes whose render would need more memory than the
+camera inside the mirror, explicit poses whose corners are not all visible (the board
+standing between the camera and a corner's reflection included), views that cannot be generated, and scenes whose render would need more memory than the
 machine has (:func:`memory_estimate`). A UTF-8 byte-order mark at the start of the file
 is accepted and ignored: editors on Windows write one, and it carries no content.
 
@@ -107,7 +107,7 @@ from spherecat.model.project import Status
 from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.model.poses import Pose
-from spherecat.scene.posegen import PoseGenerationError, generate_poses
+from spherecat.scene.posegen import PoseGenerationError, board_blocks_reflection, generate_poses
 
 
 class SceneError(ValueError):
@@ -228,8 +228,6 @@ MAX_TEXELS = 64
 #: Samples in one Mitsuba pass. Beyond, Mitsuba 3.9 splits the pass (it warned at 2.3e9
 #: samples, a 14350 px crop at 160000 spp) and the split render segfaulted.
 MAX_PASS_SAMPLES = 2**31
-#: spp of the full-frame background pass that every render makes (render.BACKGROUND_SPP).
-BACKGROUND_SPP = 16
 _VARIANT = re.compile(r"(scalar|llvm|cuda)(_ad)?_(mono|rgb|spectral)(_[a-z0-9]+)*")
 
 
@@ -572,16 +570,23 @@ def _explicit_poses(views_t: _Table, count: int | None) -> list[Pose] | None:
 
 
 def _check_visible(rig: Rig, board: Board, poses: list[Pose], views_t: _Table) -> None:
+    """Reject an explicit pose unless every corner's reflection exists and the board
+    does not stand between the camera and it (the truth's rule, see
+    :func:`spherecat.scene.posegen.board_blocks_reflection`)."""
     for i, pose in enumerate(poses):
-        status = np.asarray(rig.project(pose.transform(board.points)).status)
-        hidden = np.flatnonzero(status != Status.VISIBLE)
-        if hidden.size:
-            reasons = ", ".join(f"{k} ({Status(int(status[k])).name})" for k in hidden[:8])
-            more = f" and {hidden.size - 8} more" if hidden.size > 8 else ""
+        proj = rig.project(pose.transform(board.points))
+        status = np.asarray(proj.status)
+        what = "are not visible"
+        reasons = [f"{k} ({Status(int(s)).name})" for k, s in enumerate(status) if s != Status.VISIBLE]
+        if not reasons:
+            what = "are hidden by the board itself, which stands between the camera and their reflections"
+            reasons = [str(k) for k in np.flatnonzero(board_blocks_reflection(board, pose, proj.reflection))]
+        if reasons:
+            more = f" and {len(reasons) - 8} more" if len(reasons) > 8 else ""
             raise SceneError(
                 views_t.source,
                 f"{views_t.name('pose')}[{i}]",
-                f"{hidden.size} of {board.n} corners are not visible: {reasons}{more}",
+                f"{len(reasons)} of {board.n} corners {what}: {', '.join(reasons[:8])}{more}",
             )
 
 
@@ -611,10 +616,9 @@ def _check_memory(camera: Camera, board: Board, render: RenderSettings, top: _Ta
     Samples per pass are bounded with the full frame (a board's crop is never larger).
     """
     width, height = camera.size
-    spp = max(render.spp, BACKGROUND_SPP)
+    spp = render.spp
     if width * height * spp > MAX_PASS_SAMPLES:
-        field = "render.spp" if render.spp > BACKGROUND_SPP else "camera"
-        raise top.error(field, f"width x height x spp = {width} x {height} x {spp} = {width * height * spp:.3g}"
+        raise top.error("render.spp", f"width x height x spp = {width} x {height} x {spp} = {width * height * spp:.3g}"
                                f" samples in one Mitsuba pass, more than 2**31 = {MAX_PASS_SAMPLES:.3g}, where Mitsuba"
                                " splits the pass (and crashed); lower render.spp or the image size")
     need, have = memory_estimate(camera, board), machine_memory()
