@@ -361,7 +361,7 @@ ABSURD = [
     ({"seed": 2**64}, "seed", "<= 9223372036854775807"),
     # one Mitsuba pass of the full frame beyond 2**31 samples
     ({"render.spp": 8192}, "render.spp", "2**31"),
-    ({**_scaled(16384, 16384), "render.spp": 1}, "camera", "2**31"),
+    ({**_scaled(16384, 16384), "render.spp": 9}, "render.spp", "2**31"),
 ]
 
 
