@@ -13,8 +13,8 @@ against (the truth is the model's forward projection of the corners).
 Colours (linear, 0..1): checker squares ``dark`` and ``light``, the white border
 ``light``, the back of the board ``back``, everything else (the environment seen in the
 mirror or around it) ``background``. Square (a, b) of the checker area,
-a = floor(x / square), b = floor(y / square) in the board frame, is dark when a + b is
-even, the convention of :data:`spherecat.calib.detect.DARK_PARITY`. The board's printed face
+a = floor(x / square), b = floor(y / square) in the board frame, is dark where
+:meth:`spherecat.scene.board.Board.is_dark` says so, the renderer's convention. The board's printed face
 is its -z side (see :mod:`spherecat.scene.board`). The camera's view of the mirror is assumed
 unobstructed (the pose generator guarantees it).
 
@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
-
-from spherecat.calib.detect import DARK_PARITY
 
 
 def _grid(n: int) -> np.ndarray:
@@ -66,7 +64,7 @@ def board_colour(rig, board, pose, pixels, *, dark=0.1, light=0.9, background=0.
     on_board = hit & (x >= outline[0, 0]) & (x <= outline[1, 0]) & (y >= outline[0, 1]) & (y <= outline[2, 1])
     a, b = np.floor(x / s), np.floor(y / s)
     checker = (a >= -1) & (a <= board.cols - 1) & (b >= -1) & (b <= board.rows - 1)
-    is_dark = checker & (np.mod(a + b, 2) == DARK_PARITY)
+    is_dark = checker & board.is_dark(a, b)
     front = denom > 0  # the printed -z face looks at the incoming ray
     colour = np.where(is_dark, dark, light)
     colour = np.where(front, colour, back)

@@ -89,3 +89,31 @@ def test_board_is_immutable():
 def test_bad_arguments_name_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=f"^{name}:"):
         Board(**kwargs)
+
+
+def test_dark_squares_follow_the_documented_convention():
+    # The square between inner corners (0, 0) and (1, 1) is dark, its neighbours light,
+    # and the colours alternate (spherecat.scene.board's docstring).
+    a, b = np.meshgrid(np.arange(-1, 8), np.arange(-1, 6))
+    dark = Board.is_dark(a, b)
+    assert dark[1, 1] and not dark[1, 2] and not dark[2, 1] and dark[2, 2]
+    assert (dark[:, 1:] != dark[:, :-1]).all() and (dark[1:] != dark[:-1]).all()
+
+
+@pytest.mark.parametrize("cols, rows, border", [(8, 6, 1.0), (9, 6, 1.5), (3, 2, 2.25)])
+def test_renderer_paints_the_boards_squares(cols, rows, border):
+    # The renderer's texture, read at every texel of the checker area, against
+    # Board.is_dark of the square the texel lies in; the border is white.
+    from spherecat.render import render
+
+    board = Board(cols, rows, 12.0, border)
+    tex = render.board_texture(board)
+    x0, y0, x1, y1 = render.rendered_outline(board)
+    ty, tx = np.mgrid[0 : tex.shape[0], 0 : tex.shape[1]]
+    x = x0 + (tx + 0.5) * (x1 - x0) / tex.shape[1]
+    y = y0 + (ty + 0.5) * (y1 - y0) / tex.shape[0]
+    a, b = np.floor(x / board.square), np.floor(y / board.square)
+    checker = (a >= -1) & (a <= cols - 1) & (b >= -1) & (b <= rows - 1)
+    expected = np.where(board.is_dark(a, b), render.BLACK, render.WHITE)
+    np.testing.assert_array_equal(tex[checker], expected[checker].astype(np.float32))
+    assert (tex[~checker] == np.float32(render.WHITE)).all()

@@ -55,9 +55,10 @@ judged by, in turn:
   mirror-image order fits as well as the right one, with the board's back towards the
   mirror: that is what rejects it;
 - *colour*: the squares' brightness must match the board's checker pattern, square
-  (a, b) (a = floor(x/square), b = floor(y/square)) dark when a + b has the parity
-  :data:`DARK_PARITY`. This separates the 180-degree turn of boards whose corner
-  counts have an odd sum (9x6); for 8x6 it cannot;
+  (a, b) (a = floor(x/square), b = floor(y/square)) dark where
+  :meth:`spherecat.scene.board.Board.is_dark` says so, the renderer's pattern. This
+  separates the 180-degree turn of boards whose corner counts have an odd sum (9x6);
+  for 8x6 it cannot;
 - *canonical orientation* (needs a rig): the project's convention, R[1, 1] > 0 for the
   fitted pose (board y axis down in the camera frame), with a margin
   ``canonical_margin``. This separates the 180-degree turn of 8x6 boards.
@@ -93,11 +94,6 @@ from spherecat.scene.board import Board
 from spherecat.calib.resection import estimate_pose
 from spherecat.calib.saddle import SaddleStatus, refine_saddle
 from spherecat.scene.posegen import Pose
-
-#: Parity of a + b for the dark checker squares (a, b): 0 makes the square next to the
-#: board origin, between inner corners (0, 0) and (1, 1), dark, and so the four outer
-#: corner squares of boards with even corner counts. Must match the renderer.
-DARK_PARITY = 0
 
 DETECTIONS_FILE = "detections.json"
 FORMAT = "spherecat.detections/1"
@@ -446,13 +442,13 @@ def checker_score(image: np.ndarray, board: Board, corners_px: np.ndarray) -> fl
     corners_px: (N, 2) corners in a candidate board order (NaN allowed). Each inner
     square, (i, j) to (i + 1, j + 1), is sampled around the mean of its four corners;
     +1 when every square expected light is brighter than every square expected dark
-    (dark: (i + j) % 2 == DARK_PARITY), -1 for the opposite pattern, NaN when no square
+    (dark: ``board.is_dark(i, j)``), -1 for the opposite pattern, NaN when no square
     can be sampled.
     """
     g = corners_px.reshape(board.rows, board.cols, 2)
     centres = (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:]) / 4.0
     j, i = np.mgrid[0 : board.rows - 1, 0 : board.cols - 1]
-    sign = np.where((i + j) % 2 == DARK_PARITY, -1.0, 1.0)
+    sign = np.where(board.is_dark(i, j), -1.0, 1.0)
     ok = np.isfinite(centres).all(axis=-1)
     if not ok.any():
         return float("nan")

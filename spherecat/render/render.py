@@ -314,13 +314,13 @@ def board_texture(board) -> np.ndarray:
     """(rows, cols) float32 reflectance map of the board, row 0 at board y = y0 of
     :func:`rendered_outline`, column 0 at its x0.
 
-    The square touching the board origin's corner, board (x, y) in [-square, 0]^2, is
-    BLACK; squares alternate; the border is WHITE.
+    Square (a, b) of the checker area is BLACK where ``board.is_dark(a, b)``
+    (:class:`spherecat.scene.board.Board`), WHITE elsewhere; the border is WHITE.
     """
     n, b = _texture_grid(board)
     sq_x, sq_y = board.cols + 1, board.rows + 1
     iy, ix = np.mgrid[0:sq_y * n, 0:sq_x * n] // n
-    checker = np.where((ix + iy) % 2 == 0, BLACK, WHITE)
+    checker = np.where(board.is_dark(ix - 1, iy - 1), BLACK, WHITE)
     tex = np.full((sq_y * n + 2 * b, sq_x * n + 2 * b), WHITE)
     tex[b:b + sq_y * n, b:b + sq_x * n] = checker
     return tex.astype(np.float32)

@@ -7,6 +7,11 @@ squares, from -square to cols*square in x and from -square to rows*square in y. 
 white quiet zone of ``border`` squares surrounds it; the outline is the outer edge of
 that zone.
 
+Checker square (a, b), a = floor(x / square) and b = floor(y / square), with
+-1 <= a <= cols - 1 and -1 <= b <= rows - 1, is dark when a + b has the parity
+:attr:`Board.DARK_PARITY` (:meth:`Board.is_dark`): the renderer paints the squares
+with it and the detector's colour rule reads it, so both use this one definition.
+
 The printed face is the board's -z side. A pose maps board to camera coordinates,
 X = R P + t, so a board seen head-on by a camera has R[:, 2] pointing away from the
 camera (as OpenCV's calibrateCamera poses do); seen in the mirror, its printed face
@@ -18,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import ClassVar
 from numbers import Integral, Real
 
 import numpy as np
@@ -44,6 +50,11 @@ class Board:
     square: float
     border: float = 1.0
 
+    #: Parity of a + b for the dark checker squares (a, b): 0 makes the square next to
+    #: the board origin, between inner corners (0, 0) and (1, 1), dark, and so the four
+    #: outer corner squares of boards with even corner counts.
+    DARK_PARITY: ClassVar[int] = 0
+
     def __post_init__(self) -> None:
         for name in ("cols", "rows"):
             value = getattr(self, name)
@@ -57,6 +68,16 @@ class Board:
             if value < low or (strict and value == low):
                 raise ValueError(f"{name}: must be {'>' if strict else '>='} {low:g}, got {value!r}")
             object.__setattr__(self, name, float(value))
+
+    @staticmethod
+    def is_dark(a, b) -> np.ndarray:
+        """bool array (broadcast of a and b): checker square (a, b) is dark.
+
+        a, b: integer square indices, a = floor(x / square), b = floor(y / square) in
+        the board frame (the square between inner corners (i, j) and (i + 1, j + 1) is
+        (i, j)). Says nothing of whether (a, b) lies on the checker area.
+        """
+        return np.mod(np.asarray(a) + np.asarray(b), 2) == Board.DARK_PARITY
 
     @property
     def n(self) -> int:
