@@ -292,7 +292,7 @@ def test_image_problems_give_reasons(paper):
         detect_corners(np.zeros((h, w, 2)), board, rig)
 
 
-def test_dataset_failures_and_round_trip(paper, paper_views, tmp_path):
+def test_dataset_failures_and_round_trip(paper, paper_views, tmp_path, capfd):
     board, rig = paper.board, paper.rig
     pose, image, true_px = paper_views[0]
     views = [truth.view_truth(rig, board, paper.poses[i], i) for i in range(5)]
@@ -303,11 +303,15 @@ def test_dataset_failures_and_round_trip(paper, paper_views, tmp_path):
     (tmp_path / views[2].image).write_bytes(b"not a png at all")
     cv2.imwrite(str(tmp_path / views[4].image), good[:480, :640])  # views[3]'s image is missing
 
+    capfd.readouterr()
     result = detect_dataset(tmp_path, progress=False)
     assert [v.found for v in result.views] == [True, False, False, False, False]
     reasons = [v.reason for v in result.views]
     assert "no contrast" in reasons[1] and "cannot read" in reasons[2]
     assert "missing" in reasons[3] and "camera's is" in reasons[4]
+    # The unreadable and the missing image are reasons, not OpenCV warnings on stderr.
+    err = capfd.readouterr().err
+    assert "findDecoder" not in err and "WARN" not in err and "libpng" not in err, err
     np.testing.assert_array_less(_errors(result.views[0], true_px), MAX_PX)
 
     data = json.loads((tmp_path / detect.DETECTIONS_FILE).read_text())
@@ -333,13 +337,73 @@ def test_folder_of_images_with_a_scene(paper, paper_views, tmp_path):
     assert _errors(result.views[0], true_px).max() < MAX_PX
 
 
-def test_command_line(paper, paper_views, tmp_path, capsys):
+def test_command_line(paper, paper_views, tmp_path, capfd):
     parser = argparse.ArgumentParser()
     detect.add_arguments(parser)
     assert detect.run(parser.parse_args([str(tmp_path), "--quiet"])) == 2
-    assert "truth.json" in capsys.readouterr().err
-    cv2.imwrite(str(tmp_path / "a.png"), imaging.to_uint8(paper_views[2][1]))
+    assert "truth.json" in capfd.readouterr().err
     args = parser.parse_args([str(tmp_path), "--scene", str(SCENES / "paper.toml"), "--quiet"])
+    # No board found at all: exit 1, every view's reason, and no OpenCV warnings.
+    png = cv2.imencode(".png", imaging.to_uint8(paper_views[2][1]))[1].tobytes()
+    (tmp_path / "a.png").write_bytes(png[:1000])
+    assert detect.run(args) == 1
+    out, err = capfd.readouterr()
+    assert "0/1 boards found" in out and "a: not found: cannot read the image file" in out
+    assert "no board found" in err and "WARN" not in err and "libpng" not in err, err
+    (tmp_path / "a.png").write_bytes(png)
     assert detect.run(args) == 0
-    assert "1/1 boards found" in capsys.readouterr().out
-    assert load_detections(tmp_path / detect.DETECTIONS_FILE).views[0].found
+    assert "1/1 boards found" in capfd.readouterr().out
+    path = tmp_path / detect.DETECTIONS_FILE
+    good = path.read_bytes()
+    assert load_detections(path).views[0].found
+    # A run that finds fewer boards keeps the better file, and says so.
+    (tmp_path / "a.png").write_bytes(png[:1000])
+    assert detect.run(args) == 1
+    err = capfd.readouterr().err
+    assert f"{path}: kept, it has 1/1 boards found and this run 0/1" in err, err
+    assert path.read_bytes() == good
+
+
+def test_folder_ids_must_be_unique(paper_views, tmp_path):
+    # a.png and a.tif would both be view "a": rejected, naming both files.
+    image = imaging.to_uint8(paper_views[0][1])
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    cv2.imwrite(str(tmp_path / "a.tif"), image)
+    with pytest.raises(ValueError, match=r"a\.png and a\.tif both give view id 'a'"):
+        detect_dataset(tmp_path, scene=SCENES / "paper.toml", progress=False)
+
+
+@pytest.fixture
+def detections_file(tmp_path):
+    """A detections.json of two views written by the detector (no board in either)."""
+    for name in ("v1.png", "v2.png"):
+        cv2.imwrite(str(tmp_path / name), np.full((960, 1280), 128, dtype=np.uint8))
+    detect_dataset(tmp_path, scene=SCENES / "paper.toml", progress=False)
+    path = tmp_path / detect.DETECTIONS_FILE
+    return path, json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d["board"].update(cols=-9), "board.cols: must be an integer >= 2, got -9"),
+    (lambda d: d["views"][1].update(id=d["views"][0]["id"]),
+     "views: view id 'v1' is listed more than once (views[0], views[1])"),
+    (lambda d: d["views"][0].pop("flags"), "views[0]: missing field 'flags'"),
+    (lambda d: d["views"][1].update(flags=[1.5] * 48), "views[1].flags: expected 48 integers in 0..255"),
+    (lambda d: d.update(views={}), "views: expected a list of views, got {}"),
+])
+def test_malformed_detections_name_the_file_and_field(detections_file, change, message):
+    path, doc = detections_file
+    assert len(load_detections(path).views) == 2
+    change(doc)
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError) as info:
+        load_detections(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+def test_top_level_list_is_a_clear_error(tmp_path):
+    path = tmp_path / detect.DETECTIONS_FILE
+    path.write_text("[]")
+    with pytest.raises(ValueError) as info:
+        load_detections(path)
+    assert str(info.value) == f"{path}: expected a JSON object (a {detect.FORMAT} file), got a JSON list"

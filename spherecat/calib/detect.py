@@ -769,13 +769,54 @@ def _view_list(directory: Path, scene):
         files = sorted(p for p in directory.iterdir()
                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
         views = [(p.stem, p.name) for p in files]
+        _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
+                                                         f"{view_id!r}; rename or remove all but one")
     return rig, board, views, source
 
 
-def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def _reject_duplicates(views, message) -> None:
+    """ValueError(message(id, [image names])) for the first view id listed more than once.
+
+    views: [(id, image name)]. Two views with one id would count twice in the
+    calibration and share one pose.
+    """
+    names: dict[str, list[str]] = {}
+    for view_id, image in views:
+        names.setdefault(view_id, []).append(image)
+    for view_id, images in names.items():
+        if len(images) > 1:
+            raise ValueError(message(view_id, images))
+
+
+def _read_image(path: Path) -> tuple[np.ndarray | None, str]:
+    """(image, '') as cv2.imread gives it (IMREAD_UNCHANGED), or (None, why not).
+
+    The bytes are read here and decoded with OpenCV's logging silenced, so that a
+    missing or damaged file is this view's reason instead of OpenCV's findDecoder or
+    decoder warnings on stderr.
+    """
+    if not path.is_file():
+        return None, "image file is missing" if not path.exists() else "image path is not a file"
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return None, f"cannot read the image file ({exc.strerror or exc})"
+    if not data:
+        return None, "cannot read the image file (it is empty)"
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
-        reason = "image file is missing" if not path.exists() else "cannot read the image file"
+        return None, "cannot read the image file (not an image OpenCV decodes, or damaged)"
+    return image, ""
+
+
+def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
+    image, reason = _read_image(path)
+    if image is None:
         return _not_found(board, reason)
     try:
         return detect_corners(image, board, rig, settings)
@@ -814,6 +855,14 @@ def detect_dataset(directory, scene=None, progress: bool = True, settings: Detec
     file or the scene file is unusable. ``detections.json`` (format :data:`FORMAT`) is
     written atomically; see :func:`load_detections`.
     """
+    doc, result = _detect_views(directory, scene, progress, settings)
+    atomic.write_json(result.path, doc)
+    return result
+
+
+def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None) -> tuple[dict, Detections]:
+    """Detect every view of ``directory`` (see :func:`detect_dataset`) without writing:
+    (the detections.json document, the Detections with the path it is meant for)."""
     from tqdm import tqdm
 
     directory = Path(directory)
@@ -861,7 +910,8 @@ def _pixels_array(value, n: int, where: str) -> np.ndarray:
 def load_detections(path) -> Detections:
     """Read ``detections.json`` (``path`` is the file or its folder).
 
-    Raises ValueError naming the file and the field when it is unreadable or malformed.
+    Raises ValueError naming the file and the field (``file: field: problem``) when it
+    is unreadable or malformed, or lists one view id more than once.
     """
     import json
 
@@ -872,34 +922,52 @@ def load_detections(path) -> Detections:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: cannot read detections: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object (a {FORMAT} file), got a JSON {type(data).__name__}")
+    if data.get("format") != FORMAT:
+        raise ValueError(f"{path}: format: expected {FORMAT!r}, got {data.get('format')!r}")
+    b = data.get("board")
+    if not isinstance(b, dict):
+        raise ValueError(f"{path}: board: expected an object with cols, rows, square, got {b!r}")
     try:
-        if data.get("format") != FORMAT:
-            raise ValueError(f"{path}: format: expected {FORMAT!r}, got {data.get('format')!r}")
-        b = data["board"]
-        board = Board(cols=b["cols"], rows=b["rows"], square=b["square"], border=b.get("border", 1.0))
-        views = []
-        for i, v in enumerate(data["views"]):
-            where = f"{path}: views[{i}]"
-            flags = np.asarray(v["flags"], dtype=np.int64)
-            if flags.shape != (board.n,) or flags.min(initial=0) < 0 or flags.max(initial=0) > 255:
-                raise ValueError(f"{where}.flags: expected {board.n} integers in 0..255")
-            pose = None if v.get("pose") is None else Pose(v["pose"]["rvec"], v["pose"]["tvec"])
-            rms = v.get("fit_rms_px")
-            views.append(ViewDetection(
-                id=str(v["id"]), image=str(v["image"]), found=bool(v["found"]), reason=str(v["reason"]),
-                ordering=str(v["ordering"]), n_found=int(v["n_found"]),
-                corners_px=_pixels_array(v["corners_px"], board.n, f"{where}.corners_px"),
-                flags=flags.astype(np.uint8),
-                initial_px=_pixels_array(v["initial_px"], board.n, f"{where}.initial_px"),
-                pose=pose, fit_rms_px=float("nan") if rms is None else float(rms),
-                time_s=float(v["time_s"]),
-            ))
-    except KeyError as exc:
-        raise ValueError(f"{path}: missing field {exc.args[0]!r}") from None
-    except (TypeError, AttributeError) as exc:
-        raise ValueError(f"{path}: malformed detections: {exc}") from None
-    return Detections(board=board, views=tuple(views), source=str(data.get("source", "")), path=path,
+        board = Board(cols=b.get("cols"), rows=b.get("rows"), square=b.get("square"), border=b.get("border", 1.0))
+    except ValueError as exc:
+        raise ValueError(f"{path}: board.{exc}") from None
+    if not isinstance(data.get("views"), list):
+        raise ValueError(f"{path}: views: expected a list of views, got {data.get('views')!r}")
+    views = tuple(_view_from_json(v, board, f"{path}: views[{i}]") for i, v in enumerate(data["views"]))
+    _reject_duplicates([(v.id, f"views[{i}]") for i, v in enumerate(views)],
+                       lambda view_id, where: f"{path}: views: view id {view_id!r} is listed more than once "
+                                              f"({', '.join(where)})")
+    return Detections(board=board, views=views, source=str(data.get("source", "")), path=path,
                       settings=dict(data.get("settings", {})))
+
+
+def _view_from_json(v, board: Board, where: str) -> ViewDetection:
+    """One ``views[i]`` entry of detections.json; ValueError starting with ``where``."""
+    if not isinstance(v, dict):
+        raise ValueError(f"{where}: expected an object, got {v!r}")
+    missing = [key for key in ("id", "image", "found", "reason", "ordering", "n_found", "flags", "corners_px",
+                               "initial_px", "time_s") if key not in v]
+    if missing:
+        raise ValueError(f"{where}: missing field {missing[0]!r}")
+    corners = _pixels_array(v["corners_px"], board.n, f"{where}.corners_px")
+    initial = _pixels_array(v["initial_px"], board.n, f"{where}.initial_px")
+    flags = v["flags"]
+    if (not isinstance(flags, list) or len(flags) != board.n
+            or not all(isinstance(f, int) and not isinstance(f, bool) and 0 <= f <= 255 for f in flags)):
+        raise ValueError(f"{where}.flags: expected {board.n} integers in 0..255")
+    try:
+        pose = None if v.get("pose") is None else Pose(v["pose"]["rvec"], v["pose"]["tvec"])
+        rms = v.get("fit_rms_px")
+        return ViewDetection(
+            id=str(v["id"]), image=str(v["image"]), found=bool(v["found"]), reason=str(v["reason"]),
+            ordering=str(v["ordering"]), n_found=int(v["n_found"]), corners_px=corners,
+            flags=np.array(flags, dtype=np.uint8), initial_px=initial, pose=pose,
+            fit_rms_px=float("nan") if rms is None else float(rms), time_s=float(v["time_s"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{where}: malformed view: {exc!r}") from None
 
 
 # ------------------------------------------------------------------------ command line
@@ -914,15 +982,40 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    """``spherecat detect DIR``: write DIR/detections.json; 0 when done, 2 for unusable input."""
+    """``spherecat detect DIR``: write DIR/detections.json.
+
+    Exit codes: 0 when at least one board was found and the file written; 1 when no
+    board was found (the file is still written, with every view's reason) or when an
+    existing detections.json found more boards than this run (it is kept, and the
+    message says so); 2 for unusable input.
+    """
     try:
-        result = detect_dataset(args.dir, scene=args.scene, progress=not args.quiet)
+        doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None)
     except ValueError as exc:
         print(f"spherecat detect: {exc}", file=sys.stderr)
         return 2
     corners = sum(v.n_found for v in result.views)
-    print(f"{result.n_found}/{len(result.views)} boards found, {corners} corners; wrote {result.path}")
+    summary = f"{result.n_found}/{len(result.views)} boards found, {corners} corners"
     for v in result.views:
         if not v.found:
             print(f"  {v.id}: not found: {v.reason}")
+    previous = _previous_found(result.path)
+    if previous is not None and previous[0] > result.n_found:
+        print(f"spherecat detect: {result.path}: kept, it has {previous[0]}/{previous[1]} boards found and this run "
+              f"{summary}; remove it to replace it", file=sys.stderr)
+        return 1
+    atomic.write_json(result.path, doc)
+    print(f"{summary}; wrote {result.path}")
+    if result.n_found == 0:
+        print(f"spherecat detect: no board found in any of the {len(result.views)} views", file=sys.stderr)
+        return 1
     return 0
+
+
+def _previous_found(path: Path) -> tuple[int, int] | None:
+    """(boards found, views) of an existing, readable detections.json at ``path``, else None."""
+    try:
+        old = load_detections(path) if path.is_file() else None
+    except ValueError:
+        return None  # unreadable or malformed: nothing worth keeping
+    return None if old is None else (old.n_found, len(old.views))
