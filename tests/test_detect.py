@@ -2,8 +2,9 @@
 
 The images come from tests/imaging.py (area-averaged ray casting through the rig, no
 Mitsuba); the truth is the forward projection of the board corners at the true pose.
-Targets (issue 4, shared/notes/corners.md): within 0.05 px mean of the true corners,
-the worst corner within 0.2 px, every board found, in the board's order.
+Targets: the detector's limits of validation/thresholds.toml ([limits]
+detect.corner_err.mean_px and max_px, read here, not copied), every board found, in the
+board's order.
 """
 
 import argparse
@@ -22,9 +23,11 @@ from spherecat.calib.detect import CornerFlag, DetectorSettings, detect_corners,
 from spherecat.calib.resection import estimate_pose
 from spherecat.scene.scenefile import load_scene
 from spherecat.scene.posegen import Pose, generate_poses
+from spherecat.verify.thresholds import load_thresholds
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-MEAN_PX, MAX_PX = 0.05, 0.2
+_LIMITS = load_thresholds().limits
+MEAN_PX, MAX_PX = _LIMITS["detect.corner_err.mean_px"].max, _LIMITS["detect.corner_err.max_px"].max
 
 
 @pytest.fixture(scope="module")
