@@ -103,6 +103,17 @@ def curved_junction(shape, centre, angle1, angle2, kappa1, kappa2, dark=0.1, lig
     return np.where(sides[0] * sides[1] > 0, light, dark).mean(axis=(-1, -2))
 
 
+def _bent_junctions(rng, count, kappa_min):
+    """(centre, image) of ``count`` junctions of two parabolic edges, curvatures
+    kappa_min-0.005 / px of either sign, crossing at 54-117 degrees."""
+    for _ in range(count):
+        centre = np.full(2, 28.0) + rng.uniform(-0.5, 0.5, 2)
+        a1 = rng.uniform(0, np.pi)
+        a2 = a1 + rng.uniform(0.35, 0.65) * np.pi
+        k1, k2 = rng.choice([-1.0, 1.0], 2) * rng.uniform(kappa_min, 0.005, 2)
+        yield centre, curved_junction((56, 56), centre, a1, a2, k1, k2)
+
+
 @pytest.mark.parametrize("blur", [0.0, 1.0])
 def test_curved_edges(rng, blur):
     # Curvatures of the paper scene's bent edges (sagitta 0.06-0.16 px over an 8 px
@@ -110,12 +121,7 @@ def test_curved_edges(rng, blur):
     # precision of a sharp junction with the extra parameters; the straight-edge model
     # is pulled towards the concave sides by several hundredths.
     curved, straight = [], []
-    for _ in range(8):
-        centre = np.full(2, 28.0) + rng.uniform(-0.5, 0.5, 2)
-        a1 = rng.uniform(0, np.pi)
-        a2 = a1 + rng.uniform(0.35, 0.65) * np.pi
-        k1, k2 = rng.choice([-1.0, 1.0], 2) * rng.uniform(0.002, 0.005, 2)
-        image = curved_junction((56, 56), centre, a1, a2, k1, k2)
+    for centre, image in _bent_junctions(rng, 8, 0.002):
         if blur:
             image = ndimage.gaussian_filter(image, blur)
         start = (centre + rng.uniform(-1.0, 1.0, 2))[None]
@@ -224,7 +230,8 @@ def test_statuses_and_shapes(rng):
     centre, image = next(_junctions(rng, 1))
     fit = refine_saddle(image, np.array([[2.0, 2.0], [np.nan, 5.0], centre]), 5.0)
     assert fit.status.tolist() == [SaddleStatus.OUTSIDE_IMAGE, SaddleStatus.INVALID_INPUT, SaddleStatus.OK]
-    assert np.isnan(fit.points[:2]).all() and np.isnan(fit.shift[:2]).all()
+    assert np.isnan(fit.points[:2]).all() and np.isnan(fit.shift[:2]).all() and np.isnan(fit.std[:2]).all()
+    assert not fit.curved.any()
     # A start 1.5 px off with a 0.5 px allowance cannot reach the corner.
     far = refine_saddle(image, centre[None] + [1.5, 0.0], 5.0, max_shift=0.5)
     assert far.status[0] == SaddleStatus.LEFT_WINDOW
@@ -236,3 +243,62 @@ def test_statuses_and_shapes(rng):
         refine_saddle(image, centre[None], [5.0, 4.0])
     with pytest.raises(ValueError, match="gradient"):
         refine_saddle(image, centre[None], 5.0, gradient=np.zeros(2))
+    for level in (0.0, 1.0, np.nan):
+        with pytest.raises(ValueError, match="curvature_level"):
+            refine_saddle(image, centre[None], 5.0, curved=True, curvature_level=level)
+
+
+def _noisy_straight_junctions(rng, count, noise=0.05):
+    for centre, image in _junctions(rng, count):
+        yield centre, ndimage.gaussian_filter(image, 1.0) + rng.normal(0.0, noise, image.shape)
+
+
+@pytest.mark.parametrize("level", [0.05, 0.37])
+def test_curvature_test_keeps_the_term_at_its_level_on_straight_noisy_edges(rng, level):
+    # Straight edges: 'no curvature' is true, so the F-test keeps the term at about
+    # its level (binomial, 60 junctions: 3 sigma either side, at least 0).
+    kept = [refine_saddle(image, (centre + 0.5)[None], 5.0, gradient=np.zeros((1, 2)), curved=True,
+                          curvature_level=level).curved[0]
+            for centre, image in _noisy_straight_junctions(rng, 60)]
+    spread = 3.0 * np.sqrt(60 * level * (1 - level))
+    assert max(0.0, 60 * level - spread) <= np.sum(kept) <= 60 * level + spread, np.sum(kept)
+
+
+def test_curvature_test_keeps_the_term_on_bent_edges(rng):
+    # Bent edges without noise, at the paper scene's curvatures: the term is kept, and
+    # the corners are as accurate as with the term always fitted (test_curved_edges).
+    kept, errors = [], []
+    for centre, image in _bent_junctions(rng, 10, 0.003):
+        fit = refine_saddle(image, (centre + rng.uniform(-1.0, 1.0, 2))[None], 8.0, gradient=np.zeros((1, 2)),
+                            curved=True, curvature_level=0.37)
+        assert fit.ok[0]
+        kept.append(fit.curved[0])
+        errors.append(np.hypot(*(fit.points[0] - centre)))
+    assert np.sum(kept) >= 9 and np.mean(errors) < 0.02 and np.max(errors) < 0.04, (kept, errors)
+
+
+def test_standard_error_matches_the_scatter(rng):
+    # White noise on blurred straight junctions: |error| / std has an rms of sqrt(2)
+    # for an isotropic 2-D Gaussian error (std is the least certain direction's, so
+    # at most that); measured 1.43 here.
+    z = []
+    for centre, image in _noisy_straight_junctions(rng, 60):
+        fit = refine_saddle(image, (centre + 0.5)[None], 5.0, curved=True, curvature_level=0.37)
+        assert fit.ok[0] and fit.std[0] > 0
+        z.append(np.hypot(*(fit.points[0] - centre)) / fit.std[0])
+    assert 1.0 < np.sqrt(np.mean(np.square(z))) < 1.8, z
+
+
+def test_curvature_dropped_where_it_costs_more_than_it_can_remove(rng):
+    # Heavy noise: where the F-test keeps the term by chance (at its level), the
+    # variance it adds to the centre exceeds the square of the largest bias it could
+    # remove (0.1 px, the detector's sagitta cap) at nearly all of them, so it goes
+    # (measured: 12 of 30 kept by the test alone, 1 with the bound).
+    by_test, with_bound = [], []
+    for centre, image in _noisy_straight_junctions(rng, 30, noise=0.15):
+        start = (centre + 0.5)[None]
+        for kept, bound in ((by_test, None), (with_bound, 0.1)):
+            fit = refine_saddle(image, start, 5.0, gradient=np.zeros((1, 2)), curved=True, curvature_level=0.37,
+                                curvature_max_bias=bound)
+            kept.append(fit.curved[0])
+    assert np.sum(by_test) >= 5 and np.sum(with_bound) <= 2, (np.sum(by_test), np.sum(with_bound))

@@ -15,8 +15,10 @@ Method
 2. *Refine.* SB's own sub-pixel positions are biased under perspective and the
    mirror's shear (0.1-2.6 px). Every corner is re-refined on the original image with
    the symmetric method of :mod:`spherecat.calib.saddle`, with the edges' curvature fitted
-   per corner (``curved=True``: the mirror bends the board's lines, and a
-   straight-edge model pulls the corners towards the mirror's image centre). Its
+   per corner where an F-test on the fit says the edges are bent
+   (``curvature_level``: the mirror bends the board's lines, and a straight-edge
+   model pulls the corners towards the mirror's image centre; where noise dominates,
+   the term costs more precision than the bias it removes). Its
    window radius is ``window_scale`` x the local corner spacing (the smallest height
    of the grid cells around the corner), reduced where the mirror bends the edges so that their sagitta
    in the window stays below ``max_sagitta_px``, and clipped to [2, 10] px
@@ -161,6 +163,23 @@ class DetectorSettings:
         paper scene's close boards fits to 16 px).
     canonical_margin: |R[1, 1]| below this leaves the 180-degree turn ambiguous.
     colour_min: smallest checker-pattern score (-1..1) that decides by colour.
+    curvature_level: level of the per-corner F-test that keeps the refinement's
+        curvature term (:func:`spherecat.calib.saddle.refine_saddle`); None keeps it
+        everywhere. Where the test keeps it, it is still dropped if it adds more
+        variance to the corner than max_sagitta_px^2, the square of the largest bias
+        it can remove (``curvature_max_bias``). The paper scene's Mitsuba renders need
+        the term at most corners, where its effect (a few thousandths of a px) is small
+        against the residuals of aliasing and render noise, so the test has little
+        power there. Corner error mean / max / radial bias towards the mirror centre,
+        px, clean renders (heavy noise: read noise 150 e-, exposure 0.3, blur 1.5 px,
+        64 spp): kept everywhere 0.0188 / 0.102 / -0.0014 (0.096 / 0.95 / -0.015);
+        test alone at 0.37: 0.0189 / 0.102 / -0.0020 (0.091 / 0.95 / -0.021);
+        at 0.16: 0.0194 / 0.102 / -0.0033 (0.085 / 0.95 / -0.026);
+        at 0.01: 0.0218 / 0.074 / -0.0095 (0.076 / 0.68 / -0.035);
+        never (0.079 / 0.65 / -0.041); the default, 0.37 with the variance bound:
+        0.0189 / 0.102 / -0.0020 (0.084 / 0.68). 0.37 (about e^-1: the term's mean
+        square beats the noise's, F > 1) is the lowest of the levels measured that leaves
+        the clean scene's corners and calibration as they were.
     """
 
     window_scale: float = 0.5
@@ -172,6 +191,7 @@ class DetectorSettings:
     max_fit_rms_px: float = 50.0
     canonical_margin: float = 0.1
     colour_min: float = 0.5
+    curvature_level: float | None = 0.37
 
     def __post_init__(self) -> None:
         for name in ("window_scale", "max_sagitta_px", "max_move_px", "grid_tol", "grid_tol_px", "grid_tol_fit",
@@ -183,6 +203,8 @@ class DetectorSettings:
             raise ValueError(f"canonical_margin: must be in [0, 1), got {self.canonical_margin!r}")
         if not 0 < self.colour_min <= 1:
             raise ValueError(f"colour_min: must be in (0, 1], got {self.colour_min!r}")
+        if self.curvature_level is not None and not 0 < self.curvature_level < 1:
+            raise ValueError(f"curvature_level: must be in (0, 1) or None, got {self.curvature_level!r}")
 
 
 @dataclass(frozen=True)
@@ -568,7 +590,8 @@ def _refine(img: np.ndarray, start: np.ndarray, half: np.ndarray, settings: Dete
     """
     first = refine_saddle(img, start, half, max_shift=settings.max_move_px, curved=True)
     field = illumination_field(start, first.gradient, first.ok)
-    fit = refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field, curved=True)
+    fit = refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field, curved=True,
+                        curvature_level=settings.curvature_level, curvature_max_bias=settings.max_sagitta_px)
     return fit, field
 
 
@@ -622,7 +645,8 @@ def _recover(img, corners, usable, model, tol, half, field, settings) -> dict[in
         return {}
     todo = np.array(todo)
     again = refine_saddle(img, np.array(predictions), half[todo], max_shift=settings.max_move_px, gradient=field[todo],
-                         curved=True)
+                          curved=True, curvature_level=settings.curvature_level,
+                          curvature_max_bias=settings.max_sagitta_px)
     reach = tol.ravel()[todo] * np.sqrt(1.0 + np.array(leverages))
     keep = again.ok & (np.hypot(*(again.points - predictions).T) <= reach)
     return {int(k): again.points[i] for i, k in enumerate(todo) if keep[i]}
@@ -894,8 +918,7 @@ def _detect_views(directory, scene, progress: bool, settings: DetectorSettings |
         "time_s": time.perf_counter() - started,
         "views": [_view_json(r) for r in results],
     }
-    atomic.write_json(out, doc)
-    return Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
+    return doc, Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
 
 
 def _pixels_array(value, n: int, where: str) -> np.ndarray:

@@ -52,6 +52,22 @@ error from 0.017 to 0.008 px and their bias towards the mirror's centre from 0.0
 
 hence a window radius that the caller scales to the local corner spacing.
 
+Choosing the curvature term per corner. Its two parameters cost precision, and under
+heavy noise more than the bias they remove: on the paper scene with read noise 150 e-,
+exposure 0.3, blur 1.5 px and 64 spp, fitting it everywhere gave a mean corner error of
+0.096 px (max 0.95) against 0.079 px (max 0.65) without it, while on the clean renders
+it removes a pull towards the mirror's centre. With ``curvature_level`` the fit settles
+with the term, then an F-test of 'straight edges' (k = 0) on its residuals decides
+(:func:`_curvature_p`); where the test does not reject at that level the fit goes on
+without the term. The odd samples are correlated (pre-smoothing, O(-d) = -O(d)), so the
+test uses their covariance under white pixel noise and Satterthwaite's degrees of
+freedom; on straight junctions with white noise it keeps the term at its level
+(0.05: 3 %, 0.2: 17-18 %, 0.37: 30-35 % of 60). The same covariance gives each corner's
+standard error (:func:`_centre_cov`), and with ``curvature_max_bias`` the term is also
+dropped where the variance it adds to the centre exceeds the square of the largest bias
+it could remove (:func:`_keep_curvature`): a significance test alone keeps it, at its
+level, on noisy corners where it cannot pay off.
+
 A corner is accepted only where the even part looks like a saddle: the Hessian of a
 weighted quadratic fit to E has one eigenvalue of each sign, and the image gradients in
 the window span both directions (an edge or a flat patch does not).
@@ -66,6 +82,7 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import stats
 
 #: Default std of the Gaussian pre-smoothing, px.
 DEFAULT_SIGMA = 1.25
@@ -97,6 +114,10 @@ class SaddleRefinement:
     shift: (N,) distance from the start point, px (NaN where failed).
     gradient: (N, 2) illumination gradient gamma (relative change per px) at the last
         step; NaN where failed.
+    curved: (N,) bool, the curvature term is in the final fit (False where failed).
+    std: (N,) standard error of the refined point along its least certain direction,
+        px, from the final fit's residuals taken as white pixel noise
+        (:func:`_centre_cov`); NaN where failed.
     """
 
     points: np.ndarray
@@ -104,6 +125,8 @@ class SaddleRefinement:
     iterations: np.ndarray
     shift: np.ndarray
     gradient: np.ndarray
+    curved: np.ndarray
+    std: np.ndarray
 
     @property
     def ok(self) -> np.ndarray:
@@ -111,12 +134,18 @@ class SaddleRefinement:
         return self.status == SaddleStatus.OK
 
 
-def _window(half_window: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Offsets (M, 2) on a disc, their weights (M,), and the quadratic-fit operator (6, M).
+def _window(half_window: float, sigma: float) -> tuple[np.ndarray, ...]:
+    """Offsets (M, 2) on a disc, their weights (M,), the quadratic-fit operator (6, M)
+    and the noise covariance of the weighted odd samples, (V, tr V, |V|_F^2).
 
     The weights fall off as a Gaussian of standard deviation half_window / 2 and vanish
     outside the disc; offsets and weights are symmetric under d -> -d. The operator maps
     samples to (a, b, c, e, g, h) of f = a dx^2 + b dx dy + c dy^2 + e dx + g dy + h.
+    V is the covariance of sqrt(w) O(d) for white pixel noise of unit variance, up to a
+    constant factor: the image smoothed with a Gaussian of std sigma has the
+    autocorrelation exp(-|x - y|^2 / (4 sigma^2)) (the kernel's self-convolution;
+    exact for a continuous image, within 1e-3 relative on the pixel grid for
+    sigma >= 1 px), so cov(O(d_m), O(d_n)) = (C(d_m - d_n) - C(d_m + d_n)) / 2.
     """
     n = int(np.ceil(half_window))
     step = 0.5 if half_window < 4 else 1.0  # enough samples in small windows
@@ -129,7 +158,81 @@ def _window(half_window: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     design = np.stack([dx * dx, dx * dy, dy * dy, dx, dy, np.ones_like(dx)], axis=-1)
     sw = np.sqrt(w)[:, None]
     operator = np.linalg.pinv(design * sw) * sw.T
-    return np.stack([dx, dy], axis=-1), w, operator
+    offsets = np.stack([dx, dy], axis=-1)
+
+    def autocorrelation(diff):
+        return np.exp(-np.sum(diff**2, axis=-1) / (4.0 * sigma**2))
+
+    odd = 0.5 * (autocorrelation(offsets[:, None] - offsets[None]) - autocorrelation(offsets[:, None] + offsets[None]))
+    noise = sw * odd * sw.T
+    return offsets, w, operator, (noise, float(np.trace(noise)), float(np.sum(noise**2)))
+
+
+def _curvature_p(design: np.ndarray, target: np.ndarray, noise) -> float:
+    """p-value of the F-test of 'no curvature' (the last two columns of ``design`` zero).
+
+    design: (M, p) weighted columns, the curvature's two last; target: (M,) weighted
+    odd part; noise: (V, tr V, |V|_F^2) of :func:`_window`. The samples are correlated
+    (the pre-smoothing, and O(-d) = -O(d)), so the two residual sums of squares are
+    scaled by their expectations under white pixel noise, tr(P V) and tr(M V), and
+    their degrees of freedom are Satterthwaite's, tr(A V)^2 / tr((A V)^2), with P the
+    projection onto the curvature columns orthogonal to the others and M = I - H the
+    full model's residual projection. p is small where the curvature explains more
+    of the odd part than noise would.
+    """
+    V, trace_v, frob_v = noise
+    q = np.linalg.qr(design)[0]
+    a = q.T @ target
+    rss_full = max(float(target @ target - a @ a), 0.0)
+    gain = float(a[-2:] @ a[-2:])
+    vq = V @ q
+    qvq = q.T @ vq
+    t_p, t_m = float(np.trace(qvq[-2:, -2:])), trace_v - float(np.trace(qvq))
+    if not (rss_full > 0 and t_p > 0 and t_m > 0):  # an exact fit, or no noise reaches the columns
+        return 0.0 if gain > 0 else 1.0
+    nu1 = t_p**2 / float(np.sum(qvq[-2:, -2:] ** 2))
+    nu2 = t_m**2 / (frob_v - 2.0 * float(np.sum(vq**2)) + float(np.sum(qvq**2)))
+    return float(stats.f.sf((gain / t_p) / (rss_full / t_m), nu1, nu2))
+
+
+def _noise_variance(design: np.ndarray, target: np.ndarray, noise) -> float:
+    """Pixel noise variance, in the units of V, from the fit's residuals: RSS / tr(M V)
+    (see :func:`_curvature_p`); NaN where no noise reaches the residuals."""
+    V, trace_v, _ = noise
+    q = np.linalg.qr(design)[0]
+    a = q.T @ target
+    t_m = trace_v - float(np.trace(q.T @ V @ q))
+    return max(float(target @ target - a @ a), 0.0) / t_m if t_m > 0 else float("nan")
+
+
+def _centre_cov(design: np.ndarray, noise, shading: float, variance: float) -> np.ndarray:
+    """(2, 2) covariance, px^2, of the returned centre: variance x L V L^T for the linear
+    estimator L = pinv(design), the step's two columns first and, when ``shading`` > 0,
+    the free illumination gradient's next (the returned centre adds shading x gamma).
+    Where model error (aliasing, other edges) rather than noise makes the residuals,
+    the variance from them overstates the noise."""
+    q, r = np.linalg.qr(design)
+    estimator = np.linalg.solve(r, q.T)
+    rows = estimator[:2] + shading * estimator[2:4] if shading > 0 else estimator[:2]
+    return variance * rows @ noise[0] @ rows.T
+
+
+def _keep_curvature(design, target, noise, shading: float, level: float, max_bias: float | None) -> bool:
+    """Whether the curvature term (the last two columns of ``design``) stays in the fit.
+
+    It stays where the F-test rejects straight edges at ``level`` (:func:`_curvature_p`)
+    and, with ``max_bias`` (px), where the variance it adds to the centre, the trace of
+    cov(with) - cov(without) under the full fit's noise, is below max_bias^2: a term
+    that can remove a bias of at most max_bias cannot pay for more.
+    """
+    if _curvature_p(design, target, noise) > level:
+        return False
+    if max_bias is None:
+        return True
+    variance = _noise_variance(design, target, noise)
+    cost = np.trace(_centre_cov(design, noise, shading, variance)) - np.trace(
+        _centre_cov(design[:, :-2], noise, shading, variance))
+    return bool(cost <= max_bias**2)
 
 
 def _smoothed(patch: np.ndarray, grid: np.ndarray, positions: np.ndarray, sigma: float):
@@ -187,6 +290,8 @@ def refine_saddle(
     max_shift=None,
     gradient=None,
     curved: bool = False,
+    curvature_level: float | None = None,
+    curvature_max_bias: float | None = None,
 ) -> SaddleRefinement:
     """Refine chessboard corners to the centre of point symmetry of the smoothed image.
 
@@ -209,6 +314,13 @@ def refine_saddle(
         not returned). Removes the bias of bent edges, at some cost in precision where
         the edges are straight, most in small windows (the mean error on exact
         straight junctions with a 5 px window grows from below 0.01 to about 0.015 px).
+    curvature_level: with ``curved``, keep the curvature term for a corner only where
+        an F-test on the fit's residuals (:func:`_curvature_p`), made where the fit
+        with it settles, rejects straight edges at this level (a probability in
+        (0, 1)); elsewhere the fit goes on without it. None keeps it everywhere.
+    curvature_max_bias: with ``curvature_level``, the largest bias (px) the term can
+        remove, e.g. the edges' largest sagitta in the window: it is also dropped
+        where it adds more variance than that squared (:func:`_keep_curvature`).
 
     Returns a :class:`SaddleRefinement`. A corner that cannot be refined gets NaN and a
     status, never an exception. Raises ValueError for a non-2-D image or wrong shapes.
@@ -223,6 +335,8 @@ def refine_saddle(
     hw = _per_corner(half_window, n, "half_window")
     sig = _per_corner(DEFAULT_SIGMA if sigma is None else sigma, n, "sigma")
     limit = hw if max_shift is None else _per_corner(max_shift, n, "max_shift")
+    if curvature_level is not None and not 0.0 < curvature_level < 1.0:
+        raise ValueError(f"curvature_level: expected a probability in (0, 1) or None, got {curvature_level!r}")
     fixed = None
     if gradient is not None:
         fixed = np.asarray(gradient, dtype=np.float64)
@@ -233,16 +347,18 @@ def refine_saddle(
     gamma = np.full((n, 2), np.nan)
     status = np.full(n, SaddleStatus.INVALID_INPUT, dtype=np.int8)
     iterations = np.zeros(n, dtype=np.int32)
+    used_k = np.zeros(n, dtype=bool)
+    std = np.full(n, np.nan)
     height, width = img.shape
-    windows: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    windows: dict[tuple[float, float], tuple[np.ndarray, ...]] = {}
 
     for k in range(n):
         p0, h, s, lim = pts[k], hw[k], sig[k], limit[k]
         if not (np.all(np.isfinite(p0)) and np.isfinite(h) and h > 0 and np.isfinite(s) and s > 0 and lim >= 0):
             continue
-        if h not in windows:
-            windows[h] = _window(h)
-        offsets, weights, operator = windows[h]
+        if (h, s) not in windows:
+            windows[h, s] = _window(h, s)
+        offsets, weights, operator, noise = windows[h, s]
         sqrt_w = np.sqrt(weights)[:, None]
         half_r2 = 0.5 * np.sum(offsets**2, axis=1, keepdims=True)
         # The patch must hold the window anywhere within max_shift, plus the
@@ -256,6 +372,8 @@ def refine_saddle(
         grid = np.arange(-reach, reach + 1, dtype=np.float64)
         centre = p0.copy()
         status[k] = SaddleStatus.NO_CONVERGENCE
+        with_k, tested = curved, not curved or curvature_level is None
+        shading = 0.0 if fixed is not None else s**2 + PIXEL_VARIANCE
         for it in range(1, max_iter + 1):
             iterations[k] = it
             rel = centre - (u0, v0)
@@ -263,17 +381,20 @@ def refine_saddle(
             s_minus, g_minus = _smoothed(patch, grid, rel - offsets, s)
             even, odd = 0.5 * (s_plus + s_minus), 0.5 * (s_plus - s_minus)
             grad_even = 0.5 * (g_plus - g_minus)
+            # Columns: the step, the free illumination gradient, then the curvature
+            # (last, for the nested test of :func:`_curvature_p`).
             columns = [-grad_even]
-            if curved:
-                columns.append(-half_r2 * grad_even)
             if fixed is None:
                 columns.append(offsets * even[:, None])
                 rhs = odd
             else:
                 rhs = odd - (offsets @ fixed[k]) * even
-            sol = np.linalg.lstsq(np.concatenate(columns, axis=1) * sqrt_w, rhs * sqrt_w[:, 0], rcond=None)[0]
+            if with_k:
+                columns.append(-half_r2 * grad_even)
+            design, target = np.concatenate(columns, axis=1) * sqrt_w, rhs * sqrt_w[:, 0]
+            sol = np.linalg.lstsq(design, target, rcond=None)[0]
             step = sol[:2]
-            gamma[k] = sol[-2:] if fixed is None else fixed[k]
+            gamma[k] = sol[2:4] if fixed is None else fixed[k]
             # A step longer than the window leaves the linearisation's range.
             length = np.hypot(*step)
             if length > h:
@@ -282,15 +403,26 @@ def refine_saddle(
             if np.hypot(*(centre - p0)) > lim:
                 status[k] = SaddleStatus.LEFT_WINDOW
                 break
+            if length < tol and not tested:
+                # Settled with the curvature term: keep it only if the test says so,
+                # else go on from here with straight edges.
+                tested = True
+                with_k = _keep_curvature(design, target, noise, shading, curvature_level, curvature_max_bias)
+                if not with_k:
+                    continue
             if length < tol:
                 # Judged where it settled: on the way the window may straddle less.
                 ok = _is_saddle(even, grad_even, weights, operator)
                 status[k] = SaddleStatus.OK if ok else SaddleStatus.NOT_SADDLE
                 break
+        used_k[k] = with_k
         if status[k] == SaddleStatus.OK:
             out[k] = centre + (s**2 + PIXEL_VARIANCE) * gamma[k]
+            cov = _centre_cov(design, noise, shading, _noise_variance(design, target, noise))
+            std[k] = np.sqrt(np.linalg.eigvalsh(cov)[-1]) if np.isfinite(cov).all() else np.nan
 
     ok = status == SaddleStatus.OK
     gamma[~ok] = np.nan
     shift = np.where(ok, np.hypot(*(out - pts).T), np.nan)
-    return SaddleRefinement(points=out, status=status, iterations=iterations, shift=shift, gradient=gamma)
+    return SaddleRefinement(points=out, status=status, iterations=iterations, shift=shift, gradient=gamma,
+                            curved=used_k & ok, std=std)
