@@ -15,8 +15,10 @@ Method
 2. *Refine.* SB's own sub-pixel positions are biased under perspective and the
    mirror's shear (0.1-2.6 px). Every corner is re-refined on the original image with
    the symmetric method of :mod:`spherecat.calib.saddle`, with the edges' curvature fitted
-   per corner (``curved=True``: the mirror bends the board's lines, and a
-   straight-edge model pulls the corners towards the mirror's image centre). Its
+   per corner where an F-test on the fit says the edges are bent
+   (``curvature_level``: the mirror bends the board's lines, and a straight-edge
+   model pulls the corners towards the mirror's image centre; where noise dominates,
+   the term costs more precision than the bias it removes). Its
    window radius is ``window_scale`` x the local corner spacing (the smallest height
    of the grid cells around the corner), reduced where the mirror bends the edges so that their sagitta
    in the window stays below ``max_sagitta_px``, and clipped to [2, 10] px
@@ -55,9 +57,10 @@ judged by, in turn:
   mirror-image order fits as well as the right one, with the board's back towards the
   mirror: that is what rejects it;
 - *colour*: the squares' brightness must match the board's checker pattern, square
-  (a, b) (a = floor(x/square), b = floor(y/square)) dark when a + b has the parity
-  :data:`DARK_PARITY`. This separates the 180-degree turn of boards whose corner
-  counts have an odd sum (9x6); for 8x6 it cannot;
+  (a, b) (a = floor(x/square), b = floor(y/square)) dark where
+  :meth:`spherecat.scene.board.Board.is_dark` says so, the renderer's pattern. This
+  separates the 180-degree turn of boards whose corner counts have an odd sum (9x6);
+  for 8x6 it cannot;
 - *canonical orientation* (needs a rig): the project's convention, R[1, 1] > 0 for the
   fitted pose (board y axis down in the camera frame), with a margin
   ``canonical_margin``. This separates the 180-degree turn of 8x6 boards.
@@ -95,11 +98,6 @@ from spherecat.scene.board import Board
 from spherecat.calib.resection import estimate_pose
 from spherecat.calib.saddle import SaddleStatus, refine_saddle
 from spherecat.model.poses import Pose
-
-#: Parity of a + b for the dark checker squares (a, b): 0 makes the square next to the
-#: board origin, between inner corners (0, 0) and (1, 1), dark, and so the four outer
-#: corner squares of boards with even corner counts. Must match the renderer.
-DARK_PARITY = 0
 
 DETECTIONS_FILE = "detections.json"
 FORMAT = "spherecat.detections/1"
@@ -167,6 +165,23 @@ class DetectorSettings:
         paper scene's close boards fits to 16 px).
     canonical_margin: |R[1, 1]| below this leaves the 180-degree turn ambiguous.
     colour_min: smallest checker-pattern score (-1..1) that decides by colour.
+    curvature_level: level of the per-corner F-test that keeps the refinement's
+        curvature term (:func:`spherecat.calib.saddle.refine_saddle`); None keeps it
+        everywhere. Where the test keeps it, it is still dropped if it adds more
+        variance to the corner than max_sagitta_px^2, the square of the largest bias
+        it can remove (``curvature_max_bias``). The paper scene's Mitsuba renders need
+        the term at most corners, where its effect (a few thousandths of a px) is small
+        against the residuals of aliasing and render noise, so the test has little
+        power there. Corner error mean / max / radial bias towards the mirror centre,
+        px, clean renders (heavy noise: read noise 150 e-, exposure 0.3, blur 1.5 px,
+        64 spp): kept everywhere 0.0188 / 0.102 / -0.0014 (0.096 / 0.95 / -0.015);
+        test alone at 0.37: 0.0189 / 0.102 / -0.0020 (0.091 / 0.95 / -0.021);
+        at 0.16: 0.0194 / 0.102 / -0.0033 (0.085 / 0.95 / -0.026);
+        at 0.01: 0.0218 / 0.074 / -0.0095 (0.076 / 0.68 / -0.035);
+        never (0.079 / 0.65 / -0.041); the default, 0.37 with the variance bound:
+        0.0189 / 0.102 / -0.0020 (0.084 / 0.68). 0.37 (about e^-1: the term's mean
+        square beats the noise's, F > 1) is the lowest of the levels measured that leaves
+        the clean scene's corners and calibration as they were.
     """
 
     window_scale: float = 0.5
@@ -178,6 +193,7 @@ class DetectorSettings:
     max_fit_rms_px: float = 50.0
     canonical_margin: float = 0.1
     colour_min: float = 0.5
+    curvature_level: float | None = 0.37
 
     def __post_init__(self) -> None:
         for name in ("window_scale", "max_sagitta_px", "max_move_px", "grid_tol", "grid_tol_px", "grid_tol_fit",
@@ -189,6 +205,8 @@ class DetectorSettings:
             raise ValueError(f"canonical_margin: must be in [0, 1), got {self.canonical_margin!r}")
         if not 0 < self.colour_min <= 1:
             raise ValueError(f"colour_min: must be in (0, 1], got {self.colour_min!r}")
+        if self.curvature_level is not None and not 0 < self.curvature_level < 1:
+            raise ValueError(f"curvature_level: must be in (0, 1) or None, got {self.curvature_level!r}")
 
 
 @dataclass(frozen=True)
@@ -448,13 +466,13 @@ def checker_score(image: np.ndarray, board: Board, corners_px: np.ndarray) -> fl
     corners_px: (N, 2) corners in a candidate board order (NaN allowed). Each inner
     square, (i, j) to (i + 1, j + 1), is sampled around the mean of its four corners;
     +1 when every square expected light is brighter than every square expected dark
-    (dark: (i + j) % 2 == DARK_PARITY), -1 for the opposite pattern, NaN when no square
+    (dark: ``board.is_dark(i, j)``), -1 for the opposite pattern, NaN when no square
     can be sampled.
     """
     g = corners_px.reshape(board.rows, board.cols, 2)
     centres = (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:]) / 4.0
     j, i = np.mgrid[0 : board.rows - 1, 0 : board.cols - 1]
-    sign = np.where((i + j) % 2 == DARK_PARITY, -1.0, 1.0)
+    sign = np.where(board.is_dark(i, j), -1.0, 1.0)
     ok = np.isfinite(centres).all(axis=-1)
     if not ok.any():
         return float("nan")
@@ -574,7 +592,8 @@ def _refine(img: np.ndarray, start: np.ndarray, half: np.ndarray, settings: Dete
     """
     first = refine_saddle(img, start, half, max_shift=settings.max_move_px, curved=True)
     field = illumination_field(start, first.gradient, first.ok)
-    fit = refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field, curved=True)
+    fit = refine_saddle(img, start, half, max_shift=settings.max_move_px, gradient=field, curved=True,
+                        curvature_level=settings.curvature_level, curvature_max_bias=settings.max_sagitta_px)
     return fit, field
 
 
@@ -628,7 +647,8 @@ def _recover(img, corners, usable, model, tol, half, field, settings) -> dict[in
         return {}
     todo = np.array(todo)
     again = refine_saddle(img, np.array(predictions), half[todo], max_shift=settings.max_move_px, gradient=field[todo],
-                         curved=True)
+                          curved=True, curvature_level=settings.curvature_level,
+                          curvature_max_bias=settings.max_sagitta_px)
     reach = tol.ravel()[todo] * np.sqrt(1.0 + np.array(leverages))
     keep = again.ok & (np.hypot(*(again.points - predictions).T) <= reach)
     return {int(k): again.points[i] for i, k in enumerate(todo) if keep[i]}
@@ -775,13 +795,54 @@ def _view_list(directory: Path, scene):
         files = sorted(p for p in directory.iterdir()
                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
         views = [(p.stem, p.name) for p in files]
+        _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
+                                                         f"{view_id!r}; rename or remove all but one")
     return rig, board, views, source
 
 
-def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def _reject_duplicates(views, message) -> None:
+    """ValueError(message(id, [image names])) for the first view id listed more than once.
+
+    views: [(id, image name)]. Two views with one id would count twice in the
+    calibration and share one pose.
+    """
+    names: dict[str, list[str]] = {}
+    for view_id, image in views:
+        names.setdefault(view_id, []).append(image)
+    for view_id, images in names.items():
+        if len(images) > 1:
+            raise ValueError(message(view_id, images))
+
+
+def _read_image(path: Path) -> tuple[np.ndarray | None, str]:
+    """(image, '') as cv2.imread gives it (IMREAD_UNCHANGED), or (None, why not).
+
+    The bytes are read here and decoded with OpenCV's logging silenced, so that a
+    missing or damaged file is this view's reason instead of OpenCV's findDecoder or
+    decoder warnings on stderr.
+    """
+    if not path.is_file():
+        return None, "image file is missing" if not path.exists() else "image path is not a file"
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return None, f"cannot read the image file ({exc.strerror or exc})"
+    if not data:
+        return None, "cannot read the image file (it is empty)"
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
-        reason = "image file is missing" if not path.exists() else "cannot read the image file"
+        return None, "cannot read the image file (not an image OpenCV decodes, or damaged)"
+    return image, ""
+
+
+def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
+    image, reason = _read_image(path)
+    if image is None:
         return _not_found(board, reason)
     try:
         return detect_corners(image, board, rig, settings)
@@ -820,6 +881,14 @@ def detect_dataset(directory, scene=None, progress: bool = True, settings: Detec
     file or the scene file is unusable. ``detections.json`` (format :data:`FORMAT`) is
     written atomically; see :func:`load_detections`.
     """
+    doc, result = _detect_views(directory, scene, progress, settings)
+    atomic.write_json(result.path, doc)
+    return result
+
+
+def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None) -> tuple[dict, Detections]:
+    """Detect every view of ``directory`` (see :func:`detect_dataset`) without writing:
+    (the detections.json document, the Detections with the path it is meant for)."""
     from tqdm import tqdm
 
     directory = Path(directory)
@@ -851,8 +920,7 @@ def detect_dataset(directory, scene=None, progress: bool = True, settings: Detec
         "time_s": time.perf_counter() - started,
         "views": [_view_json(r) for r in results],
     }
-    atomic.write_json(out, doc)
-    return Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
+    return doc, Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
 
 
 def _pixels_array(value, n: int, where: str) -> np.ndarray:
@@ -867,7 +935,8 @@ def _pixels_array(value, n: int, where: str) -> np.ndarray:
 def load_detections(path) -> Detections:
     """Read ``detections.json`` (``path`` is the file or its folder).
 
-    Raises ValueError naming the file and the field when it is unreadable or malformed.
+    Raises ValueError naming the file and the field (``file: field: problem``) when it
+    is unreadable or malformed, or lists one view id more than once.
     """
     import json
 
@@ -878,34 +947,52 @@ def load_detections(path) -> Detections:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: cannot read detections: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object (a {FORMAT} file), got a JSON {type(data).__name__}")
+    if data.get("format") != FORMAT:
+        raise ValueError(f"{path}: format: expected {FORMAT!r}, got {data.get('format')!r}")
+    b = data.get("board")
+    if not isinstance(b, dict):
+        raise ValueError(f"{path}: board: expected an object with cols, rows, square, got {b!r}")
     try:
-        if data.get("format") != FORMAT:
-            raise ValueError(f"{path}: format: expected {FORMAT!r}, got {data.get('format')!r}")
-        b = data["board"]
-        board = Board(cols=b["cols"], rows=b["rows"], square=b["square"], border=b.get("border", 1.0))
-        views = []
-        for i, v in enumerate(data["views"]):
-            where = f"{path}: views[{i}]"
-            flags = np.asarray(v["flags"], dtype=np.int64)
-            if flags.shape != (board.n,) or flags.min(initial=0) < 0 or flags.max(initial=0) > 255:
-                raise ValueError(f"{where}.flags: expected {board.n} integers in 0..255")
-            pose = None if v.get("pose") is None else Pose(v["pose"]["rvec"], v["pose"]["tvec"])
-            rms = v.get("fit_rms_px")
-            views.append(ViewDetection(
-                id=str(v["id"]), image=str(v["image"]), found=bool(v["found"]), reason=str(v["reason"]),
-                ordering=str(v["ordering"]), n_found=int(v["n_found"]),
-                corners_px=_pixels_array(v["corners_px"], board.n, f"{where}.corners_px"),
-                flags=flags.astype(np.uint8),
-                initial_px=_pixels_array(v["initial_px"], board.n, f"{where}.initial_px"),
-                pose=pose, fit_rms_px=float("nan") if rms is None else float(rms),
-                time_s=float(v["time_s"]),
-            ))
-    except KeyError as exc:
-        raise ValueError(f"{path}: missing field {exc.args[0]!r}") from None
-    except (TypeError, AttributeError) as exc:
-        raise ValueError(f"{path}: malformed detections: {exc}") from None
-    return Detections(board=board, views=tuple(views), source=str(data.get("source", "")), path=path,
+        board = Board(cols=b.get("cols"), rows=b.get("rows"), square=b.get("square"), border=b.get("border", 1.0))
+    except ValueError as exc:
+        raise ValueError(f"{path}: board.{exc}") from None
+    if not isinstance(data.get("views"), list):
+        raise ValueError(f"{path}: views: expected a list of views, got {data.get('views')!r}")
+    views = tuple(_view_from_json(v, board, f"{path}: views[{i}]") for i, v in enumerate(data["views"]))
+    _reject_duplicates([(v.id, f"views[{i}]") for i, v in enumerate(views)],
+                       lambda view_id, where: f"{path}: views: view id {view_id!r} is listed more than once "
+                                              f"({', '.join(where)})")
+    return Detections(board=board, views=views, source=str(data.get("source", "")), path=path,
                       settings=dict(data.get("settings", {})))
+
+
+def _view_from_json(v, board: Board, where: str) -> ViewDetection:
+    """One ``views[i]`` entry of detections.json; ValueError starting with ``where``."""
+    if not isinstance(v, dict):
+        raise ValueError(f"{where}: expected an object, got {v!r}")
+    missing = [key for key in ("id", "image", "found", "reason", "ordering", "n_found", "flags", "corners_px",
+                               "initial_px", "time_s") if key not in v]
+    if missing:
+        raise ValueError(f"{where}: missing field {missing[0]!r}")
+    corners = _pixels_array(v["corners_px"], board.n, f"{where}.corners_px")
+    initial = _pixels_array(v["initial_px"], board.n, f"{where}.initial_px")
+    flags = v["flags"]
+    if (not isinstance(flags, list) or len(flags) != board.n
+            or not all(isinstance(f, int) and not isinstance(f, bool) and 0 <= f <= 255 for f in flags)):
+        raise ValueError(f"{where}.flags: expected {board.n} integers in 0..255")
+    try:
+        pose = None if v.get("pose") is None else Pose(v["pose"]["rvec"], v["pose"]["tvec"])
+        rms = v.get("fit_rms_px")
+        return ViewDetection(
+            id=str(v["id"]), image=str(v["image"]), found=bool(v["found"]), reason=str(v["reason"]),
+            ordering=str(v["ordering"]), n_found=int(v["n_found"]), corners_px=corners,
+            flags=np.array(flags, dtype=np.uint8), initial_px=initial, pose=pose,
+            fit_rms_px=float("nan") if rms is None else float(rms), time_s=float(v["time_s"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{where}: malformed view: {exc!r}") from None
 
 
 # ------------------------------------------------------------------------ command line
@@ -921,13 +1008,37 @@ def add_arguments(parser) -> None:
 
 @command("detect")
 def run(args) -> int:
-    """``spherecat detect DIR``: write DIR/detections.json; 0 when done, 2 for unusable
-    input or an unwritable DIR/detections.json."""
+    """``spherecat detect DIR``: write DIR/detections.json.
+
+    Exit codes: 0 when at least one board was found and the file written; 1 when no
+    board was found (the file is still written, with every view's reason) or when an
+    existing detections.json found more boards than this run (it is kept, and the
+    message says so); 2 for unusable input or an unwritable DIR/detections.json.
+    """
     output_dir(args.dir, files=[DETECTIONS_FILE], what="DIR")
-    result = detect_dataset(args.dir, scene=args.scene, progress=not args.quiet)
+    doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None)
     corners = sum(v.n_found for v in result.views)
-    print(f"{result.n_found}/{len(result.views)} boards found, {corners} corners; wrote {result.path}")
+    summary = f"{result.n_found}/{len(result.views)} boards found, {corners} corners"
     for v in result.views:
         if not v.found:
             print(f"  {v.id}: not found: {v.reason}")
+    previous = _previous_found(result.path)
+    if previous is not None and previous[0] > result.n_found:
+        print(f"spherecat detect: {result.path}: kept, it has {previous[0]}/{previous[1]} boards found and this run "
+              f"{summary}; remove it to replace it", file=sys.stderr)
+        return 1
+    atomic.write_json(result.path, doc)
+    print(f"{summary}; wrote {result.path}")
+    if result.n_found == 0:
+        print(f"spherecat detect: no board found in any of the {len(result.views)} views", file=sys.stderr)
+        return 1
     return 0
+
+
+def _previous_found(path: Path) -> tuple[int, int] | None:
+    """(boards found, views) of an existing, readable detections.json at ``path``, else None."""
+    try:
+        old = load_detections(path) if path.is_file() else None
+    except ValueError:
+        return None  # unreadable or malformed: nothing worth keeping
+    return None if old is None else (old.n_found, len(old.views))
