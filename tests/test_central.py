@@ -7,6 +7,7 @@ fits to those detections (from a perturbed mirror); the truth is the rig and pos
 
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,31 +15,46 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import spherecat as sc
+from spherecat.baseline import evaluate, mei
+from spherecat.baseline.fit import calibrate_central
 from spherecat.calib import calibrate as sphere_calibration
-from spherecat.baseline import central
-from spherecat.scene.scenefile import load_scene
+from spherecat.calib.detect import FORMAT, Detections, ViewDetection
 from spherecat.render.truth import Truth, view_truth, write_truth
+from spherecat.report import figures
+from spherecat.scene.scenefile import load_scene
 
 SIGMA_PX = 0.05
-SCENE = "scenes/paper.toml"
+SCENE = Path(__file__).resolve().parent.parent / "scenes" / "paper.toml"
 
 
-def _detections(rig, board, poses, sigma, seed):
-    rng = np.random.default_rng(seed)
-    out = []
-    for pose in poses:
-        proj = rig.project(pose.transform(board.points))
-        seen = (np.asarray(proj.status) == sc.Status.VISIBLE) & np.asarray(proj.in_image, dtype=bool)
-        px = proj.pixels + rng.normal(0.0, sigma, proj.pixels.shape)
-        px[~seen] = np.nan
-        out.append(px)
-    return np.array(out)
+@pytest.fixture(scope="module", autouse=True)
+def _elsewhere(tmp_path_factory):
+    """Every test here runs from an empty folder: nothing may depend on the working directory."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path_factory.mktemp("cwd"))
+        yield
 
 
-def _detections_json(ids, pixels):
-    return {"views": [{"id": i, "found": bool(np.isfinite(px).any()),
-                       "corners_px": [list(map(float, p)) if np.isfinite(p).all() else None for p in px]}
-                      for i, px in zip(ids, pixels)]}
+def _detections(board, ids, pixels):
+    """The detector's record of these pixels (NaN rows: not found), as load_detections gives it."""
+    views = []
+    for i, px in zip(ids, pixels):
+        got = np.isfinite(px).all(axis=-1)
+        views.append(ViewDetection(i, f"{i}.png", bool(got.any()), "", "plain", int(got.sum()), px,
+                                   np.zeros(board.n, np.uint8), px, None, math.nan, 0.0))
+    return Detections(board, tuple(views), "", None, {})
+
+
+def _write_detections(path, detections):
+    """detections.json in the detector's format (spherecat.calib.detect.FORMAT)."""
+    b = detections.board
+    rows = lambda px: [[float(u), float(v)] if np.isfinite([u, v]).all() else None for u, v in px]
+    path.write_text(json.dumps({
+        "format": FORMAT, "board": {"cols": b.cols, "rows": b.rows, "square": b.square, "border": b.border},
+        "views": [{"id": v.id, "image": v.image, "found": v.found, "reason": v.reason, "ordering": v.ordering,
+                   "n_found": v.n_found, "corners_px": rows(v.corners_px), "flags": [0] * b.n,
+                   "initial_px": rows(v.initial_px), "pose": None, "fit_rms_px": None, "time_s": 0.0}
+                  for v in detections.views]}))
 
 
 @pytest.fixture(scope="module")
@@ -47,17 +63,18 @@ def paper():
     rig, board, poses = scene.rig, scene.board, list(scene.poses)
     views = tuple(view_truth(rig, board, pose, i) for i, pose in enumerate(poses))
     truth = Truth(scene.name, None, rig.camera, rig.mirror, board, views, {})
-    pixels = _detections(rig, board, poses, SIGMA_PX, seed=1)
     ids = [v.id for v in views]
+    observations = sphere_calibration.synthetic_observations(rig, board, poses, SIGMA_PX, seed=1, ids=ids)
+    pixels = np.array([px for _, px, _ in observations])
     start = rig.with_mirror(sphere_calibration.perturbed_mirror(rig.mirror, seed=3))
     # Tolerances 1e-8 instead of calibrate's 1e-10: the same optimum (rms within 1e-5 px
     # here) in a fifteenth of the evaluations, which keeps this file fast.
-    sphere = sphere_calibration.calibrate(start, board, [(i, px, None) for i, px in zip(ids, pixels)],
-                                          ftol=1e-8, xtol=1e-8, gtol=1e-8)
+    sphere = sphere_calibration.calibrate(start, board, observations, ftol=1e-8, xtol=1e-8, gtol=1e-8)
     assert sphere.success, sphere.message
-    comparison = central.evaluate(truth, _detections_json(ids, pixels), sphere)
+    detections = _detections(board, ids, pixels)
+    comparison = evaluate.evaluate(truth, detections, sphere)
     return {"scene": scene, "truth": truth, "pixels": pixels, "ids": ids, "sphere": sphere,
-            "comparison": comparison}
+            "detections": detections, "comparison": comparison}
 
 
 def test_omnidir_fits_every_view(paper):
@@ -98,7 +115,7 @@ def _lifted_errors(truth, fit, lift_mm, flip=True):
                 pred = fit.project(pts, k)
             else:
                 R = Rotation.from_rotvec(fit.rvecs[k]).as_matrix()
-                pred = central.project_unified(pts @ R.T + fit.tvecs[k], fit.K, fit.xi, fit.dist)
+                pred = mei.project_unified(pts @ R.T + fit.tvecs[k], fit.K, fit.xi, fit.dist)
             errs.append(np.linalg.norm(pred - true_px, axis=-1))
         out.append(np.concatenate(errs))
     return np.array(out)
@@ -160,7 +177,7 @@ def test_central_pose_maps_the_mirror_image_of_the_board(paper):
 def test_scipy_fit_reaches_the_omnidir_optimum(paper):
     board, pixels = paper["truth"].board, paper["pixels"]
     omni = paper["comparison"].central
-    ls = central.calibrate_central(board, pixels, (1280, 960), solver="scipy")
+    ls = calibrate_central(board, pixels, (1280, 960), solver="scipy")
     assert ls.status == "ok" and ls.solver == "scipy", ls.message
     assert ls.used.all()
     # Two independent optimisers of the same model and data: same minimum.
@@ -182,10 +199,33 @@ def test_unified_projection_follows_mei_equations():
     yd = radial * y + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     expected = np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
     imaged = Xs[:, 2] + xi > 0
-    got = central.project_unified(X, K, xi, (k1, k2, p1, p2))
+    got = mei.project_unified(X, K, xi, (k1, k2, p1, p2))
     assert np.allclose(got[imaged], expected[imaged], atol=1e-9)
     assert np.isnan(got[~imaged]).all() and (~imaged).any()
-    assert got.shape == (200, 2) and central.project_unified(X.reshape(4, 50, 3), K, xi).shape == (4, 50, 2)
+    assert got.shape == (200, 2) and mei.project_unified(X.reshape(4, 50, 3), K, xi).shape == (4, 50, 2)
+
+
+def test_unified_projection_masks_points_that_omnidir_images_wrongly():
+    """cv2.omnidir.projectPoints returns a finite pixel for a point with no image
+    (z + xi |X| <= 0); that pixel is the image of another direction (Mei's inverse map
+    takes it elsewhere), so project_unified answers NaN there."""
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    xi = 0.8
+    rng = np.random.default_rng(7)
+    d = rng.normal(size=(100, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    hidden = d[d[:, 2] + xi < 0] * 100.0
+    assert len(hidden) > 0
+    pix, _ = cv2.omnidir.projectPoints(hidden.reshape(1, -1, 3), np.zeros(3), np.zeros(3), K, xi, np.zeros((1, 4)))
+    pix = pix.reshape(-1, 2)
+    assert np.isfinite(pix).all()
+    m = (pix - K[:2, 2]) / K[0, 0]
+    r2 = np.sum(m * m, axis=-1)
+    eta = (xi + np.sqrt(1.0 + (1.0 - xi * xi) * r2)) / (1.0 + r2)
+    back = np.concatenate([eta[:, None] * m, (eta - xi)[:, None]], axis=-1)
+    cos = np.sum(back * hidden / np.linalg.norm(hidden, axis=-1, keepdims=True), axis=-1)
+    assert (cos < 0.99).all()                 # another direction, at least 8 degrees away
+    assert np.isnan(mei.project_unified(hidden, K, xi)).all()
 
 
 def test_omnidir_assertion_is_caught_and_reported(paper):
@@ -193,7 +233,7 @@ def test_omnidir_assertion_is_caught_and_reported(paper):
     rng = np.random.default_rng(0)
     # Corners scattered at random: no view passes omnidir's initialisation.
     noise = rng.uniform([0.0, 0.0], [1280.0, 960.0], (6, board.n, 2))
-    fit = central.calibrate_central(board, noise, (1280, 960), solver="omnidir")
+    fit = calibrate_central(board, noise, (1280, 960), solver="omnidir")
     assert fit.status == "failed" and fit.solver == "none" and not fit.success
     assert fit.attempts and all(a.status == "error" for a in fit.attempts)
     assert "Assertion failed" in fit.attempts[0].message
@@ -201,7 +241,7 @@ def test_omnidir_assertion_is_caught_and_reported(paper):
     assert np.isnan(fit.K).all() and not fit.used.any() and np.isnan(fit.residuals_px).all()
     assert "omnidir error" in fit.message
     # "auto" goes on to the scipy fit, which cannot explain noise either.
-    auto = central.calibrate_central(board, noise, (1280, 960))
+    auto = calibrate_central(board, noise, (1280, 960))
     assert auto.status == "failed" and auto.attempts[-1].solver == "scipy"
     assert json.dumps(auto.summary(), allow_nan=False)
 
@@ -210,46 +250,57 @@ def test_too_few_views_is_a_status(paper):
     board, pixels = paper["truth"].board, paper["pixels"]
     sparse = pixels[:4].copy()
     sparse[:, 5:] = np.nan          # 5 corners per view: below MIN_CORNERS
-    fit = central.calibrate_central(board, sparse, (1280, 960))
+    fit = calibrate_central(board, sparse, (1280, 960))
     assert fit.status == "failed" and fit.attempts[0].status == "too_few_views"
 
 
 def test_bad_arguments_raise_naming_them(paper):
     board, pixels = paper["truth"].board, paper["pixels"]
     with pytest.raises(ValueError, match="observations"):
-        central.calibrate_central(board, pixels[:, :10], (1280, 960))
+        calibrate_central(board, pixels[:, :10], (1280, 960))
     with pytest.raises(ValueError, match="image_size"):
-        central.calibrate_central(board, pixels, (1280.5, 960))
+        calibrate_central(board, pixels, (1280.5, 960))
     with pytest.raises(ValueError, match="solver"):
-        central.calibrate_central(board, pixels, (1280, 960), solver="mrcal")
+        calibrate_central(board, pixels, (1280, 960), solver="mrcal")
     with pytest.raises(ValueError, match="center_px"):
-        central.calibrate_central(board, pixels, (1280, 960), center_px=(1.0, float("nan")))
+        calibrate_central(board, pixels, (1280, 960), center_px=(1.0, float("nan")))
 
 
 def test_metrics_are_json_ready_and_flatten(paper):
     m = paper["comparison"].metrics
     text = json.dumps(m, allow_nan=False)
     assert json.loads(text)["central"]["solver"] == "omnidir"
-    flat = central.flatten_metrics(m)
+    flat = evaluate.flatten_metrics(m)
     assert flat["central.sphere_ahead"] == 1.0
     assert flat["central.central.heldout.off_plane.rim.rms_px"] == m["central"]["heldout"]["off_plane"]["rim"]["rms_px"]
     assert all(isinstance(v, float) for v in flat.values())
 
 
-def test_run_baseline_from_files_renders_the_figure(paper, tmp_path):
+def test_run_baseline_reads_the_files_through_the_shared_loaders(paper, tmp_path):
     scene, truth, sphere = paper["scene"], paper["truth"], paper["sphere"]
     write_truth(tmp_path, scene, list(truth.views), variant="scalar_rgb")
-    (tmp_path / "detections.json").write_text(json.dumps(_detections_json(paper["ids"], paper["pixels"])))
+    _write_detections(tmp_path / "detections.json", paper["detections"])
     calib = {"mirror": {"center": sphere.mirror.center.tolist(), "radius": sphere.mirror.radius},
              "views": [{"id": i, "rvec": p.rvec.tolist(), "tvec": p.tvec.tolist()} for i, p in sphere.poses]}
     (tmp_path / "calib.json").write_text(json.dumps(calib))
-    png = tmp_path / "central.png"
-    metrics = central.run_baseline(tmp_path, figure_path=png)
-    expected = paper["comparison"].metrics
-    for model in ("sphere", "central"):
-        assert metrics[model]["reprojection"]["all"]["rms_px"] == pytest.approx(
-            expected[model]["reprojection"]["all"]["rms_px"], rel=1e-9)
-    image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
-    assert png.stat().st_size > 10_000 and image is not None and image.shape[0] > 400 and image.shape[1] > 600
+    from_files = evaluate.run_baseline(tmp_path)
+    # The same corners, truth and calibration through the files: the same numbers.
+    assert json.dumps(from_files.metrics, sort_keys=True) == json.dumps(paper["comparison"].metrics, sort_keys=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "detections.json", "truth.json"]
+
+
+def test_bad_input_files_are_named(paper, tmp_path):
+    truth, sphere = paper["truth"], paper["sphere"]
+    (tmp_path / "detections.json").write_text(json.dumps({"format": FORMAT, "views": []}))
+    with pytest.raises(ValueError, match=r"detections\.json: missing field 'board'"):
+        evaluate.evaluate(truth, tmp_path / "detections.json", sphere)
+    (tmp_path / "calib.json").write_text(json.dumps({"views": []}))
+    with pytest.raises(ValueError, match=r"calib\.json: missing field 'mirror'"):
+        evaluate.evaluate(truth, paper["detections"], tmp_path / "calib.json")
+
+
+def test_figure_shows_both_models(paper):
+    png = figures.central_baseline(paper["comparison"])
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert len(png) > 10_000 and image is not None and image.shape[0] > 400 and image.shape[1] > 600
     assert image.std() > 10                 # not a blank canvas
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

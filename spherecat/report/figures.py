@@ -4,7 +4,8 @@
 - ``residuals``: the reprojection residual scatter and the x-error histogram with a
   normality test (Fig. 7);
 - ``rig``: camera, mirror, and the true and recovered board poses in 3D (Fig. 8);
-- ``throughput``: FP/BP points per second against n (Fig. 4).
+- ``throughput``: FP/BP points per second against n (Fig. 4);
+- ``central_baseline``: the sphere model's and the central baseline's errors across the image.
 
 Figures are drawn with matplotlib's object API on an Agg canvas (no pyplot, no display,
 no global backend state). Pixels follow OpenCV (centres at integers); 3D plots are in
@@ -18,6 +19,7 @@ import math
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure as MplFigure
 
 DPI = 110
@@ -221,6 +223,56 @@ def sweep(rows: list[dict], parameter: str, errors: list[str]) -> bytes:
         ax.set_title(metric, fontsize=9)
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
+    return png(fig)
+
+
+def central_baseline(comparison) -> bytes:
+    """Error magnitude across the image, sphere model (left) and central model (right).
+
+    Top row: each detected corner at its pixel, coloured by its reprojection distance
+    (px). Bottom row: each off-plane held-out point at its true pixel, coloured by the
+    distance between the model's prediction and the truth (px). Each row shares one
+    colour scale (up to its 99th percentile); the centre/rim boundary is dotted, the
+    mirror's outline dashed. ``comparison``: a
+    :class:`spherecat.baseline.evaluate.BaselineEvaluation`.
+    """
+    w, h = comparison.image_size
+    fig = MplFigure(figsize=(11.0, 9.0), layout="constrained")
+    axes = fig.subplots(2, 2, sharex=True, sharey=True)
+    m = comparison.metrics
+    off = comparison.heldout["off_plane"]
+    rows = (
+        ("reprojection", "reprojection distance (px)",
+         {k: (comparison.observed, np.linalg.norm(v, axis=-1)) for k, v in comparison.residuals.items()},
+         lambda key: m[key]["reprojection"]["all"]),
+        ("off-plane held-out", "prediction error (px)",
+         {k: (off["true_px"], off[k]) for k in ("sphere", "central")},
+         lambda key: m[key]["heldout"]["off_plane"]["all"]),
+    )
+    names = {"sphere": "sphere model (non-central)", "central": f"central model ({m['central']['solver']})"}
+    _, outlines = comparison.limb
+    for row, (what, label, data, stats_of) in zip(axes, rows):
+        finite = np.concatenate([v[np.isfinite(v)] for _, v in data.values()] + [np.zeros(1)])
+        norm = Normalize(vmin=0.0, vmax=max(float(np.percentile(finite, 99)), 1e-6))
+        scatter = None
+        for ax, key in zip(row, ("sphere", "central")):
+            px, mag = data[key]
+            ok = np.isfinite(mag)
+            scatter = ax.scatter(px[ok][:, 0], px[ok][:, 1], c=mag[ok], s=7, cmap="viridis", norm=norm,
+                                 edgecolors="none")
+            for outline, style in zip(outlines, (":", "--")):
+                ax.plot(outline[:, 0], outline[:, 1], style, color="0.4", lw=0.8)
+            st = stats_of(key)
+            text = "no points" if st["n"] == 0 else (
+                f"rms {st['rms_px']:.3f}  mean {st['mean_px']:.3f}  max {st['max_px']:.3f} px")
+            ax.set_title(f"{names[key]}: {what}\n{text}", fontsize=9)
+            ax.set_xlim(-0.5, w - 0.5)
+            ax.set_ylim(h - 0.5, -0.5)
+            ax.set_aspect("equal")
+        row[0].set_ylabel("v (px)")
+        fig.colorbar(scatter, ax=list(row), label=label, shrink=0.85)
+    for ax in axes[-1]:
+        ax.set_xlabel("u (px)")
     return png(fig)
 
 

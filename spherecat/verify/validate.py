@@ -12,7 +12,7 @@ The chain (``validate_scene``):
    per-view pose error (rotation in degrees, translation in mm), detected-vs-true corner
    error, reprojection residuals and their normality;
 4. Table 1 (analytic vs finite-difference Jacobian), the FP/BP throughput (Fig. 4) and,
-   when :mod:`spherecat.baseline.central` is present, the central (Mei unified) baseline;
+   when :mod:`spherecat.baseline` is present, the central (Mei unified) baseline;
 5. the report (``report.md``, ``report.html``, ``metrics.json``, ``figures/``), the
    threshold checks of ``validation/thresholds.toml`` and, with ``--baseline``, the
    regression comparison.
@@ -395,7 +395,7 @@ def validate_scene(scene_path, out_dir, *, overrides=None, limits=None, toleranc
     from spherecat.report import report
     from spherecat.io.atomic import write_json
     from spherecat.calib.calibrate import CalibrationResult, write_calibration
-    from spherecat.baseline.central import flatten_metrics
+    from spherecat.baseline.evaluate import flatten_metrics
     from spherecat.verify.regression import compare as regress
     from spherecat.verify.regression import load_baseline
     from spherecat.scene.scenefile import load_scene
@@ -540,21 +540,21 @@ def _table1_metrics(rows: list[dict]) -> dict:
 def _central(data_dir: Path, calib):
     """The central baseline on this run's detections: (its metrics dict, its figure or
     None). A failed sphere calibration or a failed central fit is reported, not raised."""
-    from spherecat.baseline import central
+    from spherecat.baseline import evaluate as baseline
     from spherecat.report import figures
     from spherecat.report.report import Figure
 
     if calib.mirror is None:
         return {"message": f"not run: the sphere calibration failed ({calib.status})"}, None
     try:
-        comparison = central.evaluate(data_dir / "truth.json", data_dir / "detections.json", calib)
+        comparison = baseline.evaluate(data_dir / "truth.json", data_dir / "detections.json", calib)
     except ValueError as exc:
         return {"message": f"not run: {exc}"}, None
     fig = Figure("central", "Residuals across the image: sphere model and central model",
-                 "Drawn by `spherecat.baseline.central.residual_figure`: each detected corner at its pixel, coloured by its "
+                 "Drawn by `spherecat.report.figures.central_baseline`: each detected corner at its pixel, coloured by its "
                  "reprojection distance, and the held-out points by their prediction error, one colour scale per row "
                  "for both models; dotted: the centre/rim boundary, dashed: the mirror's outline.",
-                 figures.png(central.residual_figure(comparison)))
+                 figures.central_baseline(comparison))
     return comparison.metrics, fig
 
 
