@@ -1,5 +1,6 @@
-"""``spherecat sweep``: parameter parsing and job sets, and a real sweep on a Dask
-LocalCluster over a tiny scene: one result per job, a table and plots, and resuming."""
+"""``spherecat sweep``: parameter parsing and job sets, a real sweep on a Dask
+LocalCluster over a tiny scene (one result per job, a table and plots, and resuming),
+and the Mitsuba race behind a failed job."""
 
 import argparse
 import json
@@ -10,6 +11,13 @@ import pytest
 from spherecat.verify import sweep
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(autouse=True)
+def _elsewhere(tmp_path, monkeypatch):
+    """Every test here runs from an empty folder: nothing may depend on, or write to, the
+    working directory."""
+    monkeypatch.chdir(tmp_path)
 
 
 def test_parse_set_reads_toml_items_and_aliases():
@@ -82,3 +90,33 @@ def test_sweep_on_a_local_cluster_writes_one_result_per_job_and_resumes(tmp_path
     assert kept.stat().st_mtime_ns == stamp and lost.is_file()
     assert [r["metrics"] for r in second] == [json.loads(kept.read_text())["metrics"],
                                              json.loads(lost.read_text())["metrics"]]
+
+
+def test_a_scene_load_never_nests_another_load(monkeypatch):
+    """Mitsuba's load_dict swaps its global file resolver and frees its copy on return,
+    while the outer load instantiates plugins on other threads (a conductor 'Al' reads
+    its spectral file through that resolver). So no plugin constructor may call
+    load_dict: the mirror integrator's shading integrator comes from the scene dict."""
+    from spherecat.render import render
+    from spherecat.scene.scenefile import load_scene
+
+    variant = render.use_variant("auto")
+    import mitsuba as mi
+
+    scene = load_scene(REPO / "scenes" / "quick.toml")
+    depth, deepest = [0], [0]
+    load = mi.load_dict
+
+    def counting(*args, **kwargs):
+        depth[0] += 1
+        deepest[0] = max(deepest[0], depth[0])
+        try:
+            return load(*args, **kwargs)
+        finally:
+            depth[0] -= 1
+
+    monkeypatch.setattr(mi, "load_dict", counting)
+    loaded = mi.load_dict(render.scene_dict(scene, scene.poses[0], variant=variant, spp=1))
+    assert deepest[0] == 1
+    if variant.startswith("llvm"):
+        assert "DirectIntegrator" in str(loaded.integrator().inner)

@@ -219,15 +219,20 @@ def _register_plugins() -> None:
     class MirrorIntegrator(mi.SamplingIntegrator):
         """Camera ray -> exact reflection on the sphere at the origin -> ``direct``.
 
-        Property: radius (mm) of the sphere centred at the world origin. What the
-        reflected (or missed) ray sees is shaded by Mitsuba's direct integrator: the
-        emission it meets, plus direct light at the board from one emitter sample.
+        Properties: radius (mm) of the sphere centred at the world origin; shading, the
+        child integrator (Mitsuba's direct, see :func:`scene_dict`) that shades what the
+        reflected (or missed) ray sees: the emission it meets, plus direct light at the
+        board from one emitter sample. The child comes from the scene dict, not from a
+        ``mi.load_dict`` here: load_dict swaps Mitsuba's global file resolver and frees
+        its copy on return, while the outer load instantiates other plugins in parallel;
+        a conductor 'Al' reading its spectral file through the freed resolver failed
+        with "basic_string::_M_create" (1 of 5 sweeps on 2 dask workers).
         """
 
         def __init__(self, props):
             super().__init__(props)
             self.radius = float(props.get("radius"))
-            self.inner = mi.load_dict({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0})
+            self.inner = props.get("shading")
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             si = scene.ray_intersect(mi.Ray3f(ray), active)
@@ -423,7 +428,8 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
         out["board"] = board_shape
     if integrator:
         if llvm_variant:
-            out["integrator"] = {"type": "spherecat_mirror", "radius": float(mirror.radius)}
+            out["integrator"] = {"type": "spherecat_mirror", "radius": float(mirror.radius),
+                                 "shading": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}}
         else:
             out["integrator"] = {"type": "path", "max_depth": 3}
     return out
