@@ -1,6 +1,6 @@
 """``spherecat sweep``: parameter parsing and job sets, a real sweep on a Dask
 LocalCluster over a tiny scene (one result per job, a table and plots, and resuming),
-and the Mitsuba race behind a failed job."""
+bounded retries of failed jobs, and the Mitsuba race behind one such failure."""
 
 import argparse
 import json
@@ -90,6 +90,47 @@ def test_sweep_on_a_local_cluster_writes_one_result_per_job_and_resumes(tmp_path
     assert kept.stat().st_mtime_ns == stamp and lost.is_file()
     assert [r["metrics"] for r in second] == [json.loads(kept.read_text())["metrics"],
                                              json.loads(lost.read_text())["metrics"]]
+
+
+def _injected(scene_path, params, job_dir, calibrator):
+    """A stand-in for run_job whose failures are injected: "once" fails on its first try
+    only (the Mitsuba error seen on a dask worker), "always" on every try, "bad" raises
+    the ValueError of bad input. Every try leaves a line in job_dir/tries."""
+    tries = Path(job_dir) / "tries"
+    tries.parent.mkdir(parents=True, exist_ok=True)
+    with tries.open("a") as f:
+        f.write("try\n")
+    n = len(tries.read_text().splitlines())
+    if params["fail"] == "once" and n == 1:
+        raise RuntimeError('failed to instantiate bsdf plugin of type "conductor": basic_string::_M_create')
+    if params["fail"] == "always":
+        raise RuntimeError(f"broken on try {n}")
+    if params["fail"] == "bad":
+        raise ValueError("scene.toml: render.spp: bad")
+    return {"params": params, "metrics": {"detect.views_total": 1}, "timings_s": {}, "render": {}}
+
+
+def test_failed_jobs_are_retried_a_bounded_number_of_times_and_reported(tmp_path, capsys):
+    from dask.distributed import LocalCluster
+
+    pending = [(name, {"fail": name}) for name in ("once", "always", "bad", "never")]
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        outcomes = dict(sweep._run_on_dask(REPO / "scenes" / "quick.toml", pending, tmp_path,
+                                           cluster.scheduler_address, 1, None, True, job=_injected))
+    tries = {name: len((tmp_path / "jobs" / name / "tries").read_text().splitlines()) for name, _ in pending}
+    assert tries == {"once": 2, "always": sweep.MAX_TRIES, "bad": 1, "never": 1}
+    # a transient failure is retried, and the result keeps a record of it
+    assert "error" not in outcomes["once"] and outcomes["once"]["metrics"] == {"detect.views_total": 1}
+    assert outcomes["once"]["retried"] == [
+        'RuntimeError: failed to instantiate bsdf plugin of type "conductor": basic_string::_M_create']
+    assert "retried" not in outcomes["never"]
+    # a job that keeps failing is reported with its error after MAX_TRIES tries
+    assert outcomes["always"]["error"] == f"RuntimeError: broken on try {sweep.MAX_TRIES}"
+    assert outcomes["always"]["tries"] == sweep.MAX_TRIES and len(outcomes["always"]["errors"]) == sweep.MAX_TRIES
+    # bad input is not retried
+    assert outcomes["bad"]["error"] == "ValueError: scene.toml: render.spp: bad" and outcomes["bad"]["tries"] == 1
+    err = capsys.readouterr().err
+    assert "job once failed (try 1 of 3), retrying: RuntimeError: failed to instantiate" in err
 
 
 def test_a_scene_load_never_nests_another_load(monkeypatch):

@@ -30,7 +30,14 @@ shared file system). Results land in one folder::
     OUT/sweep.md, sweep.html, sweep.json, figures/sweep_<parameter>.png
 
 An interrupted sweep resumes: jobs whose result.json exists are skipped. A job that
-raises is reported (and retried by the next run), the others carry on.
+raises is tried again, up to ``MAX_TRIES`` tries in all, each retry announced on
+stderr with the error: a worker can fail for reasons that a rerun does not repeat (a
+worker process that died: dask's ``KilledWorker``; a race inside a library). A
+``ValueError`` is bad input and is not retried. A job that still fails is reported
+with its last error (and every earlier one) and retried by the next run; the others
+carry on. A job that needed retries records their errors in its result.json
+(``"retried"``), so a transient failure is never silent. The retries are resubmitted
+here rather than with dask's own ``retries=``, which keeps no record of the errors.
 """
 
 from __future__ import annotations
@@ -51,6 +58,8 @@ from spherecat.verify.thresholds import read_toml
 ERRORS = ("calib.radius.abs_err_mm", "calib.radius.err_sigma", "calib.center.err_mm", "calib.reproj.mean_px",
           "detect.corner_err.mean_px", "pose.rot_err.max_deg")
 ALIASES = {"sensor.": "camera.sensor."}
+#: Tries of one job before it counts as failed (the first and two retries).
+MAX_TRIES = 3
 
 
 def canonical(field: str) -> str:
@@ -168,15 +177,18 @@ def sweep(scene_path, parameters: dict, out_dir, *, mode="grid", scheduler=None,
             results[jid] = outcome
             if "error" not in outcome:
                 write_json(out_dir / "jobs" / jid / "result.json", outcome)
-            elif progress:
-                print(f"sweep: job {jid} failed: {outcome['error']}", file=sys.stderr)
+            else:
+                print(f"sweep: job {jid} failed after {outcome['tries']} tries: {outcome['error']}", file=sys.stderr)
     ordered = [results[job_id(p)] for p in todo]
     _write_summary(out_dir, scene_path, parameters, mode, ordered)
     return ordered
 
 
-def _run_on_dask(scene_path, pending, out_dir, scheduler, workers, calibrator, progress):
-    from dask.distributed import Client, LocalCluster, as_completed
+def _run_on_dask(scene_path, pending, out_dir, scheduler, workers, calibrator, progress, job=run_job):
+    """Run ``job`` (``run_job``'s signature) for each (job id, params) in ``pending`` on
+    the scheduler at ``scheduler`` or on a LocalCluster of ``workers`` processes; yields
+    (job id, outcome) as jobs finish (see :func:`_gather`)."""
+    from dask.distributed import Client, LocalCluster
     from tqdm import tqdm
 
     cluster = None
@@ -185,26 +197,53 @@ def _run_on_dask(scene_path, pending, out_dir, scheduler, workers, calibrator, p
     else:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster)
+    bar = tqdm(total=len(pending), desc="sweep", unit="job", disable=not progress, file=sys.stderr)
     try:
-        futures = {}
-        for jid, params in pending:
-            fut = client.submit(run_job, str(scene_path), params, str(out_dir / "jobs" / jid), calibrator,
-                                key=f"spherecat-sweep-{jid}", pure=False)
-            futures[fut] = (jid, params)
-        bar = tqdm(total=len(futures), desc="sweep", unit="job", disable=not progress, file=sys.stderr)
-        for fut in as_completed(futures):
-            jid, params = futures[fut]
-            try:
-                outcome = dict(fut.result(), id=jid)
-            except Exception as exc:  # a failed job is reported; the sweep goes on
-                outcome = {"id": jid, "params": params, "error": f"{type(exc).__name__}: {exc}"}
+        for jid, outcome in _gather(client, job, (str(scene_path), str(out_dir), calibrator), pending, progress):
             bar.update(1)
             yield jid, outcome
-        bar.close()
     finally:
+        bar.close()
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _gather(client, job, args, pending, progress):
+    """Submit every pending job, retry the failed ones (module doc) and yield (job id,
+    outcome) as they finish: the job's result with "id" (and "retried", the errors of
+    the tries that failed), or {"id", "params", "error", "tries", "errors"}."""
+    from dask.distributed import as_completed
+
+    scene_path, out_dir, calibrator = args
+    errors = {jid: [] for jid, _ in pending}
+
+    def submit(jid, params):
+        return client.submit(job, scene_path, params, str(Path(out_dir) / "jobs" / jid), calibrator,
+                             key=f"spherecat-sweep-{jid}-try{len(errors[jid]) + 1}", pure=False)
+
+    futures = {submit(jid, params): (jid, params) for jid, params in pending}
+    queue = as_completed(list(futures))
+    for fut in queue:
+        jid, params = futures.pop(fut)
+        try:
+            outcome = dict(fut.result(), id=jid)
+        except Exception as exc:  # a failed job is retried or reported; the sweep goes on
+            errors[jid].append(f"{type(exc).__name__}: {exc}")
+            if len(errors[jid]) < MAX_TRIES and not isinstance(exc, ValueError):
+                if progress:
+                    print(f"sweep: job {jid} failed (try {len(errors[jid])} of {MAX_TRIES}), retrying: "
+                          f"{errors[jid][-1]}", file=sys.stderr)
+                retry = submit(jid, params)
+                futures[retry] = (jid, params)
+                queue.add(retry)
+                continue
+            outcome = {"id": jid, "params": params, "error": errors[jid][-1], "tries": len(errors[jid]),
+                       "errors": errors[jid]}
+        else:
+            if errors[jid]:
+                outcome["retried"] = errors[jid]
+        yield jid, outcome
 
 
 def _write_summary(out_dir: Path, scene_path: Path, parameters: dict, mode: str, results: list[dict]) -> None:
