@@ -28,9 +28,9 @@ pixels + 0.02 px noise) the central model misfits the corners themselves: RMS 0.
 misfit is systematic, so it persists between the corners (in-plane held-out RMS
 0.59 px, sphere 0.007 px); off the planes (24 mm) the parallax adds to it: 3.3 px RMS,
 up to 48 px at the rim (sphere 0.016 px). The central model's figures are model error:
-at 0.05 px noise they are the same to 0.01 px. With the boards far from the mirror (150-450 mm, 45 degrees tilt)
-the viewpoint spread is small: central RMS 0.044 px, in-plane 0.030 px, off-plane
-0.29 px.
+at 0.05 px noise they are the same to 0.01 px. With the boards far from the mirror
+(150-450 mm, 45 degrees tilt) the viewpoint spread is small: central RMS 0.044 px,
+in-plane 0.030 px, off-plane 0.29 px.
 """
 
 from __future__ import annotations
@@ -92,8 +92,6 @@ def heldout_points(board):
     lift = np.array([0.0, 0.0, OFF_PLANE_SQUARES * s])
     off_plane = np.concatenate([board.points - lift, board.points + lift])
     return {"in_plane": in_plane, "off_plane": off_plane}
-
-
 
 
 def mirror_outline(rig):

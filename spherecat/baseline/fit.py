@@ -416,6 +416,35 @@ def _scan_start(board, obs, found, views, size, center):
     return best
 
 
+def _unpack(x):
+    """(K (3, 3), xi, dist (4,)) from the scipy fit's parameters (fx, fy, cx, cy, xi, k1, k2, p1, p2, poses...)."""
+    K = np.array([[x[0], 0.0, x[2]], [0.0, x[1], x[3]], [0.0, 0.0, 1.0]])
+    return K, float(x[4]), x[5:9].copy()
+
+
+def _residuals_and_jacobian(x, pts, px, rows0):
+    """Residuals (m,) px, predicted - observed, and their Jacobian (m, x.size) at the scipy
+    fit's parameters ``x``, from cv2.omnidir.projectPoints; pts, px: per fitted view (in
+    order) the z-negated board points and their pixels; rows0: each view's first row."""
+    K, xi, D = _unpack(x)
+    m = int(rows0[-1])
+    res = np.empty(m)
+    J = np.zeros((m, x.size))
+    for i, (p3, p2) in enumerate(zip(pts, px)):
+        p = x[9 + 6 * i: 15 + 6 * i]
+        pred, jac = cv2.omnidir.projectPoints(p3.reshape(1, -1, 3), p[:3].copy(), p[3:].copy(), K, xi,
+                                              D.reshape(1, 4))
+        r = (pred.reshape(-1, 2) - p2).ravel()
+        bad = ~np.isfinite(r) | ~np.isfinite(jac).all(axis=1)
+        r[bad] = UNIMAGED_RESIDUAL_PX
+        jac[bad] = 0.0
+        rows = slice(rows0[i], rows0[i + 1])
+        res[rows] = r
+        J[rows, :9] = jac[:, list(_JAC_INTRINSIC_COLS)]
+        J[rows, 9 + 6 * i: 15 + 6 * i] = jac[:, :6]
+    return res, J
+
+
 def _fit_scipy(board, obs, found, views, size, center):
     """The unified model (skew 0) by least_squares; returns (_Solution or None, message)."""
     center = np.asarray(center, dtype=np.float64)
@@ -424,41 +453,17 @@ def _fit_scipy(board, obs, found, views, size, center):
         return None, "no focal length in the scan gave initial poses"
     score0, gamma, starts = best
     fit_views = [v for v in views if v in starts]
-    pts = {v: board_to_model(board.points[found[v]]) for v in fit_views}
-    px = {v: obs[v][found[v]] for v in fit_views}
+    pts = [board_to_model(board.points[found[v]]) for v in fit_views]
+    px = [obs[v][found[v]] for v in fit_views]
     n = len(fit_views)
     x0 = np.concatenate([[gamma, gamma, center[0], center[1], 1.0, 0.0, 0.0, 0.0, 0.0],
                          *[np.r_[starts[v][0], starts[v][1]] for v in fit_views]])
-    counts = [int(found[v].sum()) for v in fit_views]
-    rows0 = np.r_[0, np.cumsum(2 * np.array(counts))]
-    m = int(rows0[-1])
-
-    def unpack(x):
-        K = np.array([[x[0], 0.0, x[2]], [0.0, x[1], x[3]], [0.0, 0.0, 1.0]])
-        return K, float(x[4]), x[5:9].copy()
-
-    def evaluate(x):
-        K, xi, D = unpack(x)
-        res = np.empty(m)
-        J = np.zeros((m, x0.size))
-        for i, v in enumerate(fit_views):
-            p = x[9 + 6 * i: 15 + 6 * i]
-            pred, jac = cv2.omnidir.projectPoints(pts[v].reshape(1, -1, 3), p[:3].copy(), p[3:].copy(), K, xi,
-                                                  D.reshape(1, 4))
-            r = (pred.reshape(-1, 2) - px[v]).ravel()
-            bad = ~np.isfinite(r) | ~np.isfinite(jac).all(axis=1)
-            r[bad] = UNIMAGED_RESIDUAL_PX
-            jac[bad] = 0.0
-            rows = slice(rows0[i], rows0[i + 1])
-            res[rows] = r
-            J[rows, :9] = jac[:, list(_JAC_INTRINSIC_COLS)]
-            J[rows, 9 + 6 * i: 15 + 6 * i] = jac[:, :6]
-        return res, J
+    rows0 = np.r_[0, np.cumsum(2 * np.array([int(found[v].sum()) for v in fit_views]))]
 
     cache = {}
 
     def fun(x):
-        cache["x"], (cache["r"], cache["J"]) = x.copy(), evaluate(x)
+        cache["x"], (cache["r"], cache["J"]) = x.copy(), _residuals_and_jacobian(x, pts, px, rows0)
         return cache["r"]
 
     def jac(x):
@@ -470,7 +475,7 @@ def _fit_scipy(board, obs, found, views, size, center):
     # xi and the focal lengths are checked afterwards).
     sol = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12,
                         max_nfev=2000)
-    K, xi, D = unpack(sol.x)
+    K, xi, D = _unpack(sol.x)
     r = fun(sol.x).reshape(-1, 2)
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=-1))))
     rvecs = {v: sol.x[9 + 6 * i: 12 + 6 * i].copy() for i, v in enumerate(fit_views)}

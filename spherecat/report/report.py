@@ -344,7 +344,7 @@ def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
 
 
 def _central_section(rep: Report, central: dict) -> None:
-    """The layout of :func:`spherecat.baseline.central.compare`'s dict: one row per data set and
+    """The layout of :func:`spherecat.baseline.evaluate.metrics_dict`'s dict: one row per data set and
     mirror region, the two models' errors side by side."""
     if "sphere" not in central or "central" not in central:
         rep.paragraph(str(central.get("message", "The central baseline did not run.")))
