@@ -21,8 +21,10 @@ value list is TOML array items: ``--set mirror.center=[0,0,300],[20,0,300]``.
 
 Every job runs as one task on a Dask ``distributed`` cluster: a ``LocalCluster`` (2
 worker processes, 1 thread each) by default, or the scheduler at ``--scheduler ADDRESS``
-(the workers then need spherecat installed, and the scene file and output folder on a
-shared file system). Results land in one folder::
+(the workers then need spherecat installed, the scene file and output folder on a
+shared file system, and one thread each, ``dask worker --nthreads 1``: two Mitsuba scene
+loads in one process race on Mitsuba's global file resolver, see
+``spherecat.render.render``'s mirror integrator). Results land in one folder::
 
     OUT/jobs/<job id>/renders/   the job's rendered set (resumed like any render)
     OUT/jobs/<job id>/result.json   {"id", "params", "metrics", "timings_s", "render"}, written
