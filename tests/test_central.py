@@ -289,6 +289,28 @@ def test_run_baseline_reads_the_files_through_the_shared_loaders(paper, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "detections.json", "truth.json"]
 
 
+def test_refined_intrinsics_in_calib_json_are_used(paper, tmp_path):
+    """calib.json keeps refined intrinsics as {"names", "values", ...}: the sphere model
+    is scored with that camera (the true one gives the same numbers as none; cx moved
+    by 3 px moves the sphere model's corners by about that much)."""
+    truth, sphere, fitted = paper["truth"], paper["sphere"], paper["comparison"].central
+    cam = truth.camera
+    values = [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], cam.K[0, 1], *cam.dist]
+    calib = {"mirror": {"center": sphere.mirror.center.tolist(), "radius": sphere.mirror.radius},
+             "views": [{"id": i, "rvec": p.rvec.tolist(), "tvec": p.tvec.tolist()} for i, p in sphere.poses]}
+    rms = {}
+    for name, shift in (("true", 0.0), ("moved", 3.0)):
+        vec = list(values)
+        vec[2] += shift
+        calib["intrinsics"] = {"names": ["fx", "fy", "cx", "cy", "skew", "k1", "k2", "p1", "p2", "k3"],
+                               "values": vec, "refined": ["cx"]}
+        (tmp_path / "calib.json").write_text(json.dumps(calib))
+        m = evaluate.evaluate(truth, paper["detections"], tmp_path / "calib.json", central=fitted).metrics
+        rms[name] = m["sphere"]["reprojection"]["all"]["rms_px"]
+    assert rms["true"] == paper["comparison"].metrics["sphere"]["reprojection"]["all"]["rms_px"]
+    assert 2.5 < rms["moved"] < 3.5
+
+
 def test_bad_input_files_are_named(paper, tmp_path):
     truth, sphere = paper["truth"], paper["sphere"]
     (tmp_path / "detections.json").write_text(json.dumps({"format": FORMAT, "views": []}))
