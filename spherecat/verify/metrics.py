@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from spherecat.baseline import central
+from spherecat.baseline import evaluate as baseline
 from spherecat.model.poses import rotation_error
 
 NAN = float("nan")
@@ -322,7 +322,7 @@ class BaselineMetrics:
     comparison: object | None = None
 
     def metrics(self) -> dict:
-        return central.flatten_metrics({k: v for k, v in self.doc.items() if k != "message"})
+        return baseline.flatten_metrics({k: v for k, v in self.doc.items() if k != "message"})
 
 
 def baseline_metrics(data_dir: Path, calib) -> BaselineMetrics:
@@ -331,7 +331,7 @@ def baseline_metrics(data_dir: Path, calib) -> BaselineMetrics:
     if calib.mirror is None:
         return BaselineMetrics({"message": f"not run: the sphere calibration failed ({calib.status})"})
     try:
-        comparison = central.evaluate(data_dir / "truth.json", data_dir / "detections.json", calib.result)
+        comparison = baseline.evaluate(data_dir / "truth.json", data_dir / "detections.json", calib.result)
     except ValueError as exc:
         return BaselineMetrics({"message": f"not run: {exc}"})
     return BaselineMetrics(comparison.metrics, comparison)

@@ -14,7 +14,7 @@ The chain (:func:`validate_scene`):
 4. Table 1: this run's calibration with the analytic and with a finite-difference
    Jacobian from one start, which must reach the same optimum (deterministic: cost and
    mirror), beside the committed timings of benchmarks/bench_calibration.py; the
-   FP/BP throughput (Fig. 4); the central (Mei unified) baseline;
+   FP/BP throughput (Fig. 4); the central (Mei unified) baseline (:mod:`spherecat.baseline`);
 5. the report (``report.md``, ``report.html``, ``metrics.json``, ``figures/``), the
    threshold checks of ``validation/thresholds.toml`` and, with a baseline, the
    regression comparison. The outputs are switched into ``OUT`` only once all are
@@ -43,7 +43,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from spherecat.baseline import central
 from spherecat.calib.calibrate import CalibrationResult, calibrate, initial_poses, perturbed_mirror, write_calibration
 from spherecat.calib.detect import detect_dataset
 from spherecat.io.atomic import write_json
@@ -461,10 +460,10 @@ def _host() -> dict:
 
 def _central_figure(comparison) -> Figure:
     return Figure("central", "Residuals across the image: sphere model and central model",
-                  "Drawn by `spherecat.baseline.central.residual_figure`: each detected corner at its pixel, coloured "
+                  "Drawn by `spherecat.report.figures.central_baseline`: each detected corner at its pixel, coloured "
                   "by its reprojection distance, and the held-out points by their prediction error, one colour scale "
                   "per row for both models; dotted: the centre/rim boundary, dashed: the mirror's outline.",
-                  figures.png(central.residual_figure(comparison)))
+                  figures.central_baseline(comparison))
 
 
 def _figures(truth, data_dir: Path, cmp: TruthComparison, doc: dict) -> dict:
