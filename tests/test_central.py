@@ -315,7 +315,7 @@ def test_refined_intrinsics_in_calib_json_are_used(paper, tmp_path):
 def test_bad_input_files_are_named(paper, tmp_path):
     truth, sphere = paper["truth"], paper["sphere"]
     (tmp_path / "detections.json").write_text(json.dumps({"format": FORMAT, "views": []}))
-    with pytest.raises(ValueError, match=r"detections\.json: missing field 'board'"):
+    with pytest.raises(ValueError, match=r"detections\.json: board: "):
         evaluate.evaluate(truth, tmp_path / "detections.json", sphere)
     (tmp_path / "calib.json").write_text(json.dumps({"views": []}))
     with pytest.raises(ValueError, match=r"calib\.json: missing field 'mirror'"):
