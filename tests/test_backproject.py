@@ -141,3 +141,17 @@ def test_jacobians_nan_where_invalid(paper_mirror):
     for j in (rays.d_origin_d_direction, rays.d_direction_d_direction,
               rays.d_origin_d_mirror, rays.d_direction_d_mirror):
         assert np.isnan(j).all()
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e-160, 1e160, 1e300])
+def test_directions_of_any_representable_length(scale, rng):
+    # Directions whose squared length over- or underflows float64 are still directions.
+    mirror = MIRRORS[0]
+    p = _directions_at(mirror, rng.uniform(0.0, 0.99, 8), rng) * scale
+    rays = reflect_directions(p, mirror, jacobian=True)
+    assert rays.valid.all()
+    for i in range(len(p)):
+        S, P = _mp_reflect(p[i] / scale, mirror.center, mirror.radius)
+        assert np.abs(rays.origin[i] - S).max() <= 1e-13 * np.linalg.norm(mirror.center)
+        assert np.abs(rays.direction[i] - P).max() <= 1e-13
+    assert np.all(np.isfinite(rays.d_origin_d_mirror)) and np.all(np.isfinite(rays.d_direction_d_direction))

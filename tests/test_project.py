@@ -13,6 +13,7 @@ import pytest
 
 import spherecat as sc
 import spherecat.model.project as project
+from spherecat.model.arrays import FP_CHUNK
 from spherecat.model.project import Status, reflection_points
 from spherecat.model.reference import project_reference
 
@@ -245,7 +246,7 @@ def test_behind_camera():
 
 
 def test_chunks_and_shapes(paper_mirror, rng):
-    n = 2 * project.CHUNK + 123
+    n = 2 * FP_CHUNK + 123
     pts = rng.normal(size=(n, 3)) * 300
     full = reflection_points(pts, paper_mirror)
     idx = rng.choice(n, 25, replace=False)
@@ -308,3 +309,54 @@ def test_jacobians_nan_without_reflection(paper_mirror):
     got = reflection_points([[0.0, 0.0, 284.0], [0.0, 0.0, 1e4], [np.nan, 0, 1]],
                             paper_mirror, jacobian=True)
     assert np.isnan(got.d_points).all() and np.isnan(got.d_mirror).all()
+
+
+# ------------------------------------------------- overflow: far points (issue 9 item 7)
+
+def _far_points(rng, n):
+    """Points from 1e14 mm to float64's limit, in random directions and on the axes."""
+    dirs = np.concatenate([_unit(rng.normal(size=(n, 3))), np.eye(3), -np.eye(3),
+                           [[1.0, 1.0, 1.0], [-1.0, -0.5, 1.0]]])
+    size = 10.0 ** rng.uniform(14, 308, len(dirs))
+    size[-2:] = 1e308          # (1e308, 1e308, 1e308) and another beyond |X|^2's range
+    size[0] = 1.3e154          # where |X|^2 first overflows
+    return dirs * size[:, None]
+
+
+def test_far_points_beyond_float64_squares_match_brute_force(paper_mirror, rng):
+    # Before: beyond ~1.3e154 mm |X|^2 overflowed and the mirror vertex came back
+    # VISIBLE; (1e308, 1e308, 1e308) came back BEHIND_CAMERA.
+    pts = _far_points(rng, 30)
+    got = reflection_points(pts, paper_mirror, jacobian=True)
+    ref = project_reference(pts, paper_camera(), paper_mirror)
+    np.testing.assert_array_equal(got.status, ref.status)
+    assert got.status[-2] == Status.VISIBLE and (got.status == Status.VISIBLE).sum() > 5
+    has = np.isfinite(ref.reflection[:, 0])
+    assert np.abs(got.point[has] - ref.reflection[has]).max() <= 1e-12 * paper_mirror.radius
+    assert np.all(np.isfinite(got.d_points[has])) and np.all(np.isfinite(got.d_mirror[has]))
+
+
+def test_far_point_jacobians_match_finite_differences(paper_mirror, rng):
+    # dS/dX of a point the solver moves along its ray: central differences with steps
+    # relative to |X|, so that they are representable at 1e300 mm.
+    pts = _far_points(rng, 6)
+    got = reflection_points(pts, paper_mirror, jacobian=True)
+    for i in np.flatnonzero(got.status == Status.VISIBLE):
+        p = pts[i]
+        num = central_difference(lambda x: reflection_points(x, paper_mirror).point, p,
+                                 np.full(3, 1e-4 * np.abs(p).max()))
+        scale = np.abs(num).max()
+        assert np.allclose(got.d_points[i], num, rtol=1e-5, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("bad", [[10**400, 0, 0], [[1.0, 2.0, 3.0], [0, 0, -10**309]]])
+def test_unrepresentable_points_raise_value_error(paper_mirror, bad):
+    # Before: OverflowError from numpy's conversion.
+    with pytest.raises(ValueError, match="^points: .*float64"):
+        reflection_points(bad, paper_mirror)
+
+
+@pytest.mark.parametrize("bad", ["abc", [1.0, 2.0, 1j], [True, False, True]])
+def test_points_are_not_coerced(paper_mirror, bad):
+    with pytest.raises(ValueError, match="^points: "):
+        reflection_points(bad, paper_mirror)

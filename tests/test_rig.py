@@ -205,3 +205,19 @@ def test_property_bp_of_fp_passes_through_the_point(rig, seed):
     miss = np.linalg.norm(off - along[:, None] * rays.direction, axis=-1)
     assert np.all(along > 0)
     assert np.all(miss <= 1e-9 * (np.linalg.norm(off, axis=-1) + k))
+
+
+def test_far_points_never_give_a_wrong_visible_pixel(distorted_rig, rng):
+    # Issue 9 item 7: beyond ~1.3e154 mm the mirror vertex's pixel came back VISIBLE.
+    # Far points against the mpmath brute force, through the distorted camera.
+    from spherecat.model.reference import project_reference
+    dirs = np.concatenate([rng.normal(size=(20, 3)), [[1.0, 1.0, 1.0], [0.5, -0.3, 1.0]]])
+    dirs /= np.abs(dirs).max(axis=1, keepdims=True)
+    pts = dirs * 10.0 ** rng.uniform(150, 308, (len(dirs), 1))
+    pts[-2:] = dirs[-2:] * 1e308
+    proj = distorted_rig.project(pts)
+    ref = project_reference(pts, distorted_rig.camera, distorted_rig.mirror)
+    vis = ref.status == sc.Status.VISIBLE
+    assert vis[-2:].all() and vis.sum() > 5
+    np.testing.assert_array_equal(proj.valid, vis)
+    assert np.abs(proj.pixels[vis] - ref.pixels[vis]).max() <= 1e-9

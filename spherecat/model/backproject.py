@@ -24,13 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spherecat.model.arrays import BP_CHUNK, as_array, chunks
 from spherecat.model.mirror import SphericalMirror
-from spherecat.model.project import as_array
 
-#: Directions per internal chunk. BP does little arithmetic per direction, so memory
-#: traffic dominates: 8192 keeps the working set of a chunk (the camera's included)
-#: within a 2 MB L2 cache, which makes the cost per direction independent of n.
-CHUNK = 8192
+
+# |p|^2 within these bounds is computed without over- or underflow (float64's range
+# is 2.2e-308 .. 1.8e308).
+_TINY = 1e-290
+_HUGE = 1e290
 
 
 @dataclass(frozen=True)
@@ -96,11 +97,10 @@ def reflect_directions(directions, mirror: SphericalMirror, jacobian: bool = Fal
         if origin.shape != (n, 3) or direction.shape != (n, 3) or valid.shape != (n,):
             raise ValueError(f"out: expected arrays of shapes ({n}, 3), ({n}, 3), ({n},)")
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for lo in range(0, n, CHUNK):
-            hi = min(lo + CHUNK, n)
-            comp = np.ascontiguousarray(flat[lo:hi].T)
+        for part in chunks(n, BP_CHUNK):
+            comp = np.ascontiguousarray(flat[part].T)
             _reflect(comp[0], comp[1], comp[2], c, r, kk,
-                     origin[lo:hi], direction[lo:hi], valid[lo:hi])
+                     origin[part], direction[part], valid[part])
         if not jacobian:
             return ReflectedRays(origin.reshape(shape + (3,)), direction.reshape(shape + (3,)),
                                  valid.reshape(shape))
@@ -118,7 +118,14 @@ def reflect_directions(directions, mirror: SphericalMirror, jacobian: bool = Fal
 def _reflect(px, py, pz, c, r, kk, origin, direction, valid):
     """One chunk: fill origin (m,3), direction (m,3), valid (m,) in place."""
     cx, cy, cz = c
-    inv = 1.0 / np.sqrt(px * px + py * py + pz * pz)
+    norm2 = px * px + py * py + pz * pz
+    inv = 1.0 / np.sqrt(norm2)
+    # Lengths whose square over- or underflows: divide by the largest component first.
+    odd = np.flatnonzero(~((norm2 > _TINY) & (norm2 < _HUGE)))
+    if odd.size:
+        big = np.maximum(np.maximum(np.abs(px[odd]), np.abs(py[odd])), np.abs(pz[odd]))
+        inv[odd] = 1.0 / (big * np.sqrt((px[odd] / big) ** 2 + (py[odd] / big) ** 2
+                                        + (pz[odd] / big) ** 2))
     px, py, pz = px * inv, py * inv, pz * inv
     pc = px * cx + py * cy + pz * cz
     # (p.c)^2 - |p|^2 (|c|^2 - r^2) = |p|^2 r^2 - |c x p|^2, factored: the cross product
@@ -151,6 +158,10 @@ def _jacobians(p_raw, S, c, r):
     n = p_raw.shape[0]
     eye = np.eye(3)
     length = np.linalg.norm(p_raw, axis=-1)
+    odd = np.flatnonzero(~((length > _TINY ** 0.5) & (length < _HUGE ** 0.5)))
+    if odd.size:                                    # its square over- or underflowed
+        big = np.max(np.abs(p_raw[odd]), axis=-1)
+        length[odd] = big * np.linalg.norm(p_raw[odd] / big[:, None], axis=-1)
     p = p_raw / length[:, None]
     # Normalisation: d p_unit / d p_raw = (I - p p^T)/|p_raw|.
     dnorm = (eye - p[:, :, None] * p[:, None, :]) / length[:, None, None]

@@ -53,11 +53,15 @@ from enum import IntEnum
 
 import numpy as np
 
+from spherecat.model.arrays import FP_CHUNK, as_array, chunks
 from spherecat.model.mirror import SphericalMirror
 
-#: Points per internal chunk: keeps the working set in cache (a single pass over 1e6
-#: points is several times slower).
-CHUNK = 16384
+#: A point farther than FAR times |c| (max-norm) is a direction: it is moved along its
+#: ray to that distance before anything is squared. Its reflection point then moves by
+#: about |c| r / |X| <= 1e-20 r, far below float64 rounding, and every square stays
+#: below (1e20 * 1e100)^2 for the largest mirror allowed (mirror.MAX_LENGTH). Without
+#: it |X|^2 overflows beyond 1.3e154 mm and a wrong VISIBLE pixel came back.
+FAR = 1e20
 
 # Newton steps on h after the closed form; the last one must be below _STEP_TOL.
 _NEWTON_STEPS = 3
@@ -108,17 +112,6 @@ class Reflection:
     d_mirror: np.ndarray | None = None
 
 
-def as_array(value, name: str, last: int) -> np.ndarray:
-    """``value`` as a float64 array of shape (..., last); ValueError naming ``name``."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected numbers of shape (..., {last}): {exc}") from None
-    if arr.ndim == 0 or arr.shape[-1] != last:
-        raise ValueError(f"{name}: expected shape (..., {last}), got {arr.shape}")
-    return arr
-
-
 def reflection_points(points, mirror: SphericalMirror, jacobian: bool = False) -> Reflection:
     """Reflection points of camera-frame points in ``mirror``.
 
@@ -144,24 +137,38 @@ def reflection_points(points, mirror: SphericalMirror, jacobian: bool = False) -
     d_pts = np.full((n, 3, 3), np.nan) if jacobian else None
     d_mir = np.full((n, 3, 4), np.nan) if jacobian else None
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for lo in range(0, n, CHUNK):
-            hi = min(lo + CHUNK, n)
-            comp = np.ascontiguousarray(flat[lo:hi].T)
+        for part in chunks(n, FP_CHUNK):
+            comp = np.ascontiguousarray(flat[part].T)
+            scale = _shrink_far(comp, FAR * frame.k)
             sx, sy, sz, st, has = _solve(comp[0], comp[1], comp[2], frame)
-            out[lo:hi, 0] = sx
-            out[lo:hi, 1] = sy
-            out[lo:hi, 2] = sz
-            status[lo:hi] = st
-            if jacobian:
-                if np.any(has):
-                    idx = np.flatnonzero(has) + lo
-                    d_pts[idx], d_mir[idx] = _fermat_jacobian(out[idx], flat[idx], frame)
+            out[part, 0] = sx
+            out[part, 1] = sy
+            out[part, 2] = sz
+            status[part] = st
+            if jacobian and np.any(has):
+                idx = np.flatnonzero(has)
+                dx, d_mir[part.start + idx] = _fermat_jacobian(out[part][idx], comp.T[idx], frame)
+                # S depends on the direction of a far point only: dS/dX scales as 1/|X|.
+                d_pts[part.start + idx] = dx if scale is None else dx * scale[idx, None, None]
     return Reflection(
         point=out.reshape(shape + (3,)),
         status=status.reshape(shape),
         d_points=None if d_pts is None else d_pts.reshape(shape + (3, 3)),
         d_mirror=None if d_mir is None else d_mir.reshape(shape + (3, 4)),
     )
+
+
+def _shrink_far(comp, limit):
+    """Move points (3, m) beyond ``limit`` (max-norm) along their rays to ``limit``, in
+    place; returns the factors applied (m,), or None when no point is that far."""
+    size = np.maximum(np.maximum(np.abs(comp[0]), np.abs(comp[1])), np.abs(comp[2]))
+    far = np.flatnonzero(size > limit)          # False for NaN: those stay invalid
+    if not far.size:
+        return None
+    scale = np.ones(comp.shape[1])
+    scale[far] = limit / size[far]              # 0 for an infinite point: NaN, invalid
+    comp[:, far] *= scale[far]
+    return scale
 
 
 class _Frame:

@@ -26,12 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spherecat.model.backproject import CHUNK as BP_CHUNK
+from spherecat.model.arrays import BP_CHUNK, FP_CHUNK, as_array
 from spherecat.model.backproject import reflect_directions
 from spherecat.model.camera import Camera
 from spherecat.model.mirror import SphericalMirror
-from spherecat.model.project import CHUNK as FP_CHUNK
-from spherecat.model.project import Status, as_array, reflection_points
+from spherecat.model.project import Status, reflection_points
 
 # A visible reflection whose pixel unprojects to a direction further than this (rad)
 # from the reflection point is beyond the distortion fold (valid pixels agree to
