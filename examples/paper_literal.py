@@ -52,7 +52,7 @@ def project(rig, points):
         S_local, found = _smallest_positive_lambda(coeffs, a, b, R)
         S = X / 2 + scale[:, None] * (S_local[:, :1] * ex + S_local[:, 1:] * ey)
     S[~found] = np.nan
-    pixels = rig.camera.project(S)
+    pixels = rig.camera.project(S).pixels
     valid = found & np.all(np.isfinite(pixels), axis=1)
     return pixels.reshape(shape + (2,)), valid.reshape(shape)
 

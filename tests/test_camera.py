@@ -12,6 +12,7 @@ References used here, none of which share code with spherecat.model.camera:
 - central finite differences for the Jacobians.
 """
 
+import dataclasses
 import pickle
 import warnings
 
@@ -111,7 +112,7 @@ def test_project_matches_cv2_projectpoints(name):
     pts = random_points(np.random.default_rng(1), 20000)
     ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K,
                                np.zeros(5) if dist is None else np.array(dist))
-    assert np.max(np.abs(cam.project(pts) - ref.reshape(-1, 2))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
 
 
 def test_project_with_skew_matches_cv2_omnidir_at_xi_zero():
@@ -123,13 +124,13 @@ def test_project_with_skew_matches_cv2_omnidir_at_xi_zero():
     pts = random_points(np.random.default_rng(2), 20000)
     ref, _ = cv2.omnidir.projectPoints(pts.reshape(1, -1, 3), np.zeros(3), np.zeros(3),
                                        K, 0.0, np.array([dist]))
-    assert np.max(np.abs(cam.project(pts) - ref.reshape(-1, 2))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
 
 
 def test_project_with_skew_and_k3_matches_cv2_normalised_then_K():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pts = random_points(np.random.default_rng(3), 20000)
-    assert np.max(np.abs(cam.project(pts) - cv2_pixels(cam, pts))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - cv2_pixels(cam, pts))) <= 1e-9
 
 
 def test_project_invalid_points_are_nan_without_warnings():
@@ -139,7 +140,8 @@ def test_project_invalid_points_are_nan_without_warnings():
                     [1, np.inf, 10], [1, 2, np.inf], [-np.inf, 2, 10], [0, 0, 0], good])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        pix, d_pts, d_int = cam.project(pts, jacobian=True)
+        res = cam.project(pts, jacobian=True)
+        pix, d_pts, d_int = res.pixels, res.d_points, res.d_intrinsics
     ref, _ = cv2.projectPoints(np.array([good]), np.zeros(3), np.zeros(3), cam.K, cam.dist)
     for i in (0, 9):
         assert np.max(np.abs(pix[i] - ref.ravel())) <= 1e-9
@@ -151,12 +153,13 @@ def test_project_invalid_points_are_nan_without_warnings():
 def test_project_broadcasts_and_accepts_lists():
     cam = Camera(*CAMERAS["pincushion"], (W, H))
     pts = random_points(np.random.default_rng(4), 60).reshape(3, 4, 5, 3)
-    pix, d_pts, d_int = cam.project(pts, jacobian=True)
+    res = cam.project(pts, jacobian=True)
+    pix, d_pts, d_int = res.pixels, res.d_points, res.d_intrinsics
     assert pix.shape == (3, 4, 5, 2) and d_pts.shape == (3, 4, 5, 2, 3)
     assert d_int.shape == (3, 4, 5, 2, 10) and pix.dtype == np.float64
     flat = cv2_pixels(cam, pts.reshape(-1, 3))
     assert np.max(np.abs(pix.reshape(-1, 2) - flat)) <= 1e-9
-    single = cam.project(pts[1, 2, 3].tolist())
+    single = cam.project(pts[1, 2, 3].tolist()).pixels
     assert single.shape == (2,) and np.max(np.abs(single - pix[1, 2, 3])) <= 1e-12
 
 
@@ -165,10 +168,32 @@ def test_projects_many_blocks_consistently():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pts = random_points(np.random.default_rng(5), 40000)
     pts[::997, 2] = -1.0
-    pix = cam.project(pts)
+    pix = cam.project(pts).pixels
     front = pts[:, 2] > 0
     assert np.all(np.isnan(pix[~front]))
     assert np.max(np.abs(pix[front] - cv2_pixels(cam, pts[front]))) <= 1e-9
+
+
+def test_results_are_frozen_dataclasses_like_the_rigs():
+    # Issue 10 item 7: project returned an array or a 3-tuple, unproject a 2- or
+    # 4-tuple, while Rig returns frozen dataclasses.
+    cam = Camera(*CAMERAS["barrel"], (W, H))
+    pts = np.array([[1.0, 2.0, 10.0], [1.0, 2.0, -10.0], [np.nan, 0.0, 1.0]])
+    plain, full = cam.project(pts), cam.project(pts, jacobian=True)
+    for res in (plain, full):
+        assert isinstance(res, camera_module.CameraProjection)
+        assert res.valid.tolist() == [True, False, False]
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            res.pixels = None
+    assert plain.d_points is None and plain.d_intrinsics is None
+    assert full.d_points.shape == (3, 2, 3) and full.d_intrinsics.shape == (3, 2, 10)
+    np.testing.assert_array_equal(plain.pixels, full.pixels)
+    back = cam.unproject(plain.pixels, jacobian=True)
+    assert isinstance(back, camera_module.Unprojection)
+    assert back.valid.tolist() == [True, False, False]
+    assert back.d_pixels.shape == (3, 3, 2) and back.d_intrinsics.shape == (3, 3, 10)
+    assert cam.unproject(plain.pixels).d_pixels is None
+    assert np.abs(back.direction[0] - pts[0] / np.linalg.norm(pts[0])).max() <= 1e-12
 
 
 # ----------------------------------------------------------------- unprojection
@@ -179,7 +204,8 @@ def test_unproject_inverts_projection_over_whole_image(name, step):
     # Every pixel for the brief's realistic lens; a 4 px grid for the others.
     cam = Camera(*CAMERAS[name], (W, H))
     pix = full_grid(step)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     assert np.max(np.abs(np.linalg.norm(dirs, axis=-1) - 1.0)) <= 4e-16
     assert np.all(dirs[:, 2] > 0)
@@ -191,7 +217,8 @@ def test_unproject_without_distortion_is_inverse_of_K():
     K, _ = CAMERAS["skew"]
     cam = Camera(K, None, (W, H))
     pix = full_grid(7.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     ray = np.linalg.solve(K, np.column_stack([pix, np.ones(len(pix))]).T).T
     ref = ray / np.linalg.norm(ray, axis=1, keepdims=True)
     assert valid.all() and np.max(np.abs(dirs - ref)) <= 1e-15
@@ -206,7 +233,8 @@ def test_unproject_flags_pixels_beyond_the_fold(dist):
     r_fold = _first_fold(dist)
     d_max = r_fold * (1 + dist[0] * r_fold**2 + dist[1] * r_fold**4)
     pix = full_grid(4.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     rd = np.hypot((pix[:, 0] - 639.5) / 500.0, (pix[:, 1] - 479.5) / 500.0)
     clear = np.abs(rd - d_max) > 1e-6
     assert np.array_equal(valid[clear], (rd < d_max)[clear])
@@ -224,7 +252,8 @@ def test_unproject_absurd_distortion_never_returns_wrong_numbers():
     dist = (-0.9, 0.3, 0.05, -0.04, 0.02)
     cam = Camera(k_matrix(450.0, 470.0, 639.5, 479.5, skew=2.0), dist, (W, H))
     pix = full_grid(4.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     assert np.all(np.isnan(dirs[~valid]))
     x, y = dirs[valid, 0] / dirs[valid, 2], dirs[valid, 1] / dirs[valid, 2]
@@ -239,7 +268,8 @@ def test_unproject_strong_tangential_fold_has_no_missed_preimage():
     dist = (0.0, 0.0, 0.3, 0.2, 0.0)
     cam = Camera(k_matrix(450.0, 470.0, 639.5, 479.5, skew=2.0), dist, (W, H))
     pix = full_grid(8.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     x, y = dirs[valid, 0] / dirs[valid, 2], dirs[valid, 1] / dirs[valid, 2]
     assert np.all(_fd_det(x, y, dist) > 0)
@@ -272,7 +302,8 @@ def test_unproject_flags_points_that_run_out_of_iterations(monkeypatch):
     monkeypatch.setattr(camera_module, "MAX_ITERATIONS", 2)
     cam = Camera(*CAMERAS["barrel"], (W, H))
     pix = full_grid(8.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     assert np.all(np.isnan(dirs[~valid]))
     assert np.max(np.abs(cv2_pixels(cam, dirs[valid]) - pix[valid])) <= 1e-10
@@ -289,7 +320,8 @@ def test_in_domain_is_the_branch_that_unproject_inverts():
     inside = cam.in_domain(pts)
     clear = np.abs(r - r_fold) > 1e-9
     assert np.array_equal(inside[clear], (r < r_fold)[clear])
-    dirs, valid = cam.unproject(cam.project(pts[inside]))
+    back = cam.unproject(cam.project(pts[inside]).pixels)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     truth = pts[inside] / np.linalg.norm(pts[inside], axis=1, keepdims=True)
     assert np.max(np.abs(dirs - truth)) <= 1e-9
@@ -307,8 +339,10 @@ def test_unproject_nonfinite_pixels_are_invalid_without_warnings():
                     [1e300, 1e300], [100.0, 200.0]])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
-        dirs0, valid0 = Camera(cam.K, None, (W, H)).unproject(pix)
+        back = cam.unproject(pix, jacobian=True)
+        dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
+        back = Camera(cam.K, None, (W, H)).unproject(pix)
+        dirs0, valid0 = back.direction, back.valid
     assert valid.tolist() == [True, False, False, False, False, True]
     assert valid0.tolist() == [True, False, False, False, False, True]
     assert np.all(np.isnan(dirs[~valid])) and np.all(np.isnan(dirs0[~valid0]))
@@ -319,12 +353,14 @@ def test_unproject_nonfinite_pixels_are_invalid_without_warnings():
 def test_unproject_broadcasts():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pix = full_grid(97.0)[:60].reshape(3, 4, 5, 2)
-    dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
+    back = cam.unproject(pix, jacobian=True)
+    dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
     assert dirs.shape == (3, 4, 5, 3) and valid.shape == (3, 4, 5)
     assert d_pix.shape == (3, 4, 5, 3, 2) and d_int.shape == (3, 4, 5, 3, 10)
-    flat, _ = cam.unproject(pix.reshape(-1, 2))
+    flat = cam.unproject(pix.reshape(-1, 2)).direction
     assert np.array_equal(dirs.reshape(-1, 3), flat)
-    one, ok = cam.unproject([10.0, 20.0])
+    back = cam.unproject([10.0, 20.0])
+    one, ok = back.direction, back.valid
     assert one.shape == (3,) and ok.shape == () and bool(ok)
 
 
@@ -338,12 +374,13 @@ INTRINSIC_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7
 def test_project_jacobians_match_finite_differences(name):
     cam = Camera(*CAMERAS[name], (W, H))
     pts = random_points(np.random.default_rng(6), 200, r_max=0.8)
-    _, d_pts, d_int = cam.project(pts, jacobian=True)
+    res = cam.project(pts, jacobian=True)
+    d_pts, d_int = res.d_points, res.d_intrinsics
     for i, p in enumerate(pts):
-        num = central_difference(cam.project, p, np.full(3, 1e-6 * p[2]))
+        num = central_difference(lambda q: cam.project(q).pixels, p, np.full(3, 1e-6 * p[2]))
         assert np.allclose(d_pts[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
     for i, p in enumerate(pts[:40]):
-        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p),
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p).pixels,
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-6, atol=1e-7 * np.abs(num).max())
 
@@ -354,12 +391,13 @@ def test_unproject_jacobians_match_finite_differences(name):
     rng = np.random.default_rng(7)
     pix = np.column_stack([rng.uniform(-0.5, W - 0.5, 60), rng.uniform(-0.5, H - 0.5, 60)])
     pix[:4] = [[-0.5, -0.5], [W - 0.5, -0.5], [-0.5, H - 0.5], [W - 0.5, H - 0.5]]
-    dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
+    back = cam.unproject(pix, jacobian=True)
+    dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
     assert valid.all()
     for i, p in enumerate(pix):
-        num = central_difference(lambda q: cam.unproject(q)[0], p, np.full(2, 1e-3))
+        num = central_difference(lambda q: cam.unproject(q).direction, p, np.full(2, 1e-3))
         assert np.allclose(d_pix[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p)[0],
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p).direction,
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
@@ -417,8 +455,8 @@ def test_bad_K_is_rejected(K):
 
 
 @pytest.mark.parametrize("dist, what", [
-    ((0.1, 0.2, 0.3), "got 3"), ((0.0,) * 6, "got 6"), ((0.0,) * 8, "not supported"),
-    ((0.0,) * 12, "not supported"), ((0.0,) * 14, "not supported"),
+    ((0.1, 0.2, 0.3), "got 3"), ((0.0,) * 6, "got 6"), ((0.0,) * 7, "got 7"),
+    ((0.0,) * 12, "thin-prism.*not supported"), ((0.0,) * 14, "tilted.*not supported"),
     ((0.1, np.nan, 0, 0, 0), "finite"), (np.zeros((2, 5)), "vector"),
 ])
 def test_bad_dist_is_rejected(dist, what):
@@ -474,9 +512,10 @@ def test_property_round_trip_on_the_lens_branch(case):
     x, y = pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2]
     pts = pts[_fd_det(x, y, dist) > 0.05]
     assert cam.in_domain(pts).all()
-    pix = cam.project(pts)
+    pix = cam.project(pts).pixels
     assert np.max(np.abs(pix - cv2_pixels(cam, pts))) <= 1e-9 * max(1.0, np.abs(pix).max() / 1e4)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     assert np.max(np.abs(cv2_pixels(cam, dirs) - pix)) <= 1e-10 * max(1.0, np.abs(pix).max() / 1e4)
     truth = pts / np.linalg.norm(pts, axis=1, keepdims=True)

@@ -70,7 +70,7 @@ def test_bent_edges_do_not_pull_towards_the_mirror_centre(paper, paper_views):
     # The mirror bends the board's lines, concave towards the mirror's image centre; a
     # straight-edge corner model moves every corner that way (0.02-0.03 px mean error,
     # 0.002 px radial bias on these views with small windows).
-    centre = paper.camera.project(paper.mirror.center)
+    centre = paper.camera.project(paper.mirror.center).pixels
     err, radial = [], []
     for _, image, true_px in paper_views:
         det = detect_corners(image, paper.board, paper.rig)

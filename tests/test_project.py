@@ -105,7 +105,7 @@ def test_stress_sets_against_brute_force(stress_results, name):
         n_visible += vis.sum()
         has = (got.status == Status.VISIBLE) | (got.status == Status.BEHIND_CAMERA)
         assert np.abs(got.point[has] - ref.reflection[has]).max(initial=0) <= 1e-12 * mirror.radius
-        err = np.linalg.norm(cam.project(got.point[vis]) - ref.pixels[vis], axis=-1)
+        err = np.linalg.norm(cam.project(got.point[vis]).pixels - ref.pixels[vis], axis=-1)
         assert err.max(initial=0) <= 1e-10
         assert np.isnan(got.point[~has]).all()
     assert n_visible > 0

@@ -92,8 +92,9 @@ def test_sensor_rays_match_camera_unproject(variant, scene):
     crop = (101, 57, 333, 222)
     inside = pixels[(pixels[:, 0] >= 101 - 0.5) & (pixels[:, 0] < 101 + 333 - 0.5)
                     & (pixels[:, 1] >= 57 - 0.5) & (pixels[:, 1] < 57 + 222 - 0.5)]
-    expected, valid = cam.unproject(inside)
-    assert valid.all()
+    back = cam.unproject(inside)
+    expected = back.direction
+    assert back.valid.all()
     mi_scene = mi.load_dict(render.scene_dict(scene, scene.poses[0], variant=variant, spp=1, crop=crop,
                                               integrator=False))
     origin, d, weight = _sensor_directions(mi_scene, inside, crop, cam.size)
@@ -114,7 +115,7 @@ def test_perspective_setup_of_the_scalar_fallback(variant):
     cam = pinhole.camera
     pixels = np.random.default_rng(1).uniform([-0.5, -0.5], [cam.width - 0.5, cam.height - 0.5], (500, 2))
     _, dirs, _ = _sensor_directions(mi_scene, pixels, None, cam.size)
-    expected, _ = cam.unproject(pixels)
+    expected = cam.unproject(pixels).direction
     assert _angle_px(dirs, expected, cam.K[0, 0]).max() < 2e-3
 
 
@@ -130,8 +131,9 @@ def test_geometry_reflected_rays_pass_through_corners(variant, scene):
         vt = truth.view_truth(scene.rig, scene.board, pose, index)
         assert vt.visible.all()
         mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
-        d, valid = scene.camera.unproject(vt.corners_px)
-        assert valid.all()
+        back = scene.camera.unproject(vt.corners_px)
+        d = back.direction
+        assert back.valid.all()
         n = len(d)
         origin = np.broadcast_to(-center, (n, 3))
         si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),

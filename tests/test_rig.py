@@ -105,7 +105,8 @@ def test_distortion_fold_is_never_a_valid_pixel():
     away = np.abs(radius - fold) > 1e-6
     np.testing.assert_array_equal(folded[seen & away], radius[seen & away] > fold)
     assert np.isnan(proj.pixels[folded]).all() and not proj.in_image[folded].any()
-    dirs, ok = cam.unproject(proj.pixels[proj.valid])
+    back = cam.unproject(proj.pixels[proj.valid])
+    dirs, ok = back.direction, back.valid
     unit = S[proj.valid] / np.linalg.norm(S[proj.valid], axis=-1, keepdims=True)
     assert ok.all() and np.abs(dirs - unit).max() <= 1e-12
 

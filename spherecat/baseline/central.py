@@ -615,7 +615,8 @@ def radial_fraction(rig, pixels):
     over the limb angle ``asin(r/|c|)``: 0 at the mirror's image centre, 1 on its
     silhouette. NaN where the pixel cannot be unprojected.
     """
-    rays, valid = rig.camera.unproject(np.asarray(pixels, dtype=np.float64))
+    cam = rig.camera.unproject(np.asarray(pixels, dtype=np.float64))
+    rays, valid = cam.direction, cam.valid
     c = rig.mirror.center
     axis = c / np.linalg.norm(c)
     limb = math.asin(rig.mirror.radius / float(np.linalg.norm(c)))
@@ -889,8 +890,8 @@ def _limb(rig):
     for frac in (RIM_FRACTION, 1.0):
         a = frac * limb
         rays = (math.cos(a) * axis + math.sin(a) * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w))
-        outlines.append(rig.camera.project(rays))
-    return rig.camera.project(axis), outlines
+        outlines.append(rig.camera.project(rays).pixels)
+    return rig.camera.project(axis).pixels, outlines
 
 
 def residual_figure(comparison: Comparison) -> Figure:

@@ -76,7 +76,7 @@ from threadpoolctl import threadpool_limits
 
 import spherecat as sc
 from spherecat.io import atomic
-from spherecat.model.camera import INTRINSICS
+from spherecat.model.camera import INTRINSICS, RATIONAL_INTRINSICS
 from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose, pose_points_jacobian
 from spherecat.scene.posegen import Pose
 
@@ -133,8 +133,9 @@ class CalibrationResult:
     cost: 0.5 * sum of squared residuals (px^2) at the optimum, visible corners only.
     time_s: wall time of the call, initial poses included; solve_time_s: least_squares.
     status, success, message: see :data:`STATUSES`. skipped: [(id, reason)].
-    intrinsics, intrinsics_std: (10,) in the order ``INTRINSICS``, std NaN for those
-    held fixed; refined_intrinsics: the names refined.
+    intrinsics, intrinsics_std: (10,) in the order ``INTRINSICS`` ((13,),
+    ``RATIONAL_INTRINSICS``, for an 8-term camera), std NaN for those held fixed;
+    refined_intrinsics: the names refined.
     initial_mirror: the start. jacobian, tr_solver, jac_sparsity: how the fit was run.
     """
 
@@ -251,14 +252,14 @@ def mirror_bounds(mirror0, bounds=None):
     return lo, hi
 
 
-def _intrinsic_indices(refine_intrinsics):
+def _intrinsic_indices(refine_intrinsics, known=INTRINSICS):
     if refine_intrinsics is False or refine_intrinsics is None:
         return ()
     names = DEFAULT_REFINED_INTRINSICS if refine_intrinsics is True else tuple(refine_intrinsics)
     for name in names:
-        if name not in INTRINSICS:
-            raise ValueError(f"refine_intrinsics: unknown intrinsic {name!r}; choose from {INTRINSICS}")
-    return tuple(INTRINSICS.index(n) for n in dict.fromkeys(names))
+        if name not in known:
+            raise ValueError(f"refine_intrinsics: unknown intrinsic {name!r}; choose from {known}")
+    return tuple(known.index(n) for n in dict.fromkeys(names))
 
 
 class CalibrationProblem:
@@ -450,7 +451,7 @@ def calibrate(
     bounds: None (defaults, see the module doc) or (lower (4,), upper (4,)) on
         (cx, cy, cz, r); the start must lie inside.
     refine_intrinsics: False, True (``DEFAULT_REFINED_INTRINSICS``) or names from
-        ``INTRINSICS``.
+        the camera's ``intrinsic_names`` (``INTRINSICS``, plus k4..k6 for 8 terms).
     jacobian: "analytic" (default), "2-point" or "3-point" finite differences.
     jac_sparsity: whether the finite-difference runs get the sparsity pattern; None
         (default) gives it exactly when ``tr_solver="lsmr"`` (least_squares refuses a
@@ -484,7 +485,7 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
         raise ValueError("jac_sparsity: least_squares needs tr_solver='lsmr' with a sparsity pattern")
     mirror0 = rig0.mirror
     lo_m, hi_m = mirror_bounds(mirror0, bounds)
-    intr_idx = _intrinsic_indices(refine_intrinsics)
+    intr_idx = _intrinsic_indices(refine_intrinsics, rig0.camera.intrinsic_names)
     views_all = check_observations(board, observations)
     skipped = list(skipped)
     n_given = len(views_all) + len(skipped)
@@ -627,7 +628,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         full = np.full(board.n, np.nan)
         full[seen] = dist_all[problem.view == v]
         residuals.append((view_id, full))
-    names += [INTRINSICS[i] for i in intr_idx]
+    names += [problem.rig0.camera.intrinsic_names[i] for i in intr_idx]
 
     n_invalid = int((~visible).sum())
     tol = 1e-9 * (1.0 + np.abs(x[:4]))
@@ -654,7 +655,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         notes.append(f"{len(skipped)} of {n_given} views skipped")
 
     rig = problem.rig_at(x)
-    intr_std = np.full(len(INTRINSICS), np.nan)
+    intr_std = np.full(problem.rig0.camera.intrinsics.size, np.nan)
     intr_std[list(intr_idx)] = std[4 + 6 * len(started):]
     return CalibrationResult(
         mirror=None if rig is None else rig.mirror, std=MirrorStd(std[:3].copy(), float(std[3])), poses=poses,
@@ -663,7 +664,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         nfev=counts["nfev"], njev=counts["njev"], cost=cost, time_s=time.perf_counter() - common["t0"],
         status=status, success=status == "converged", message="; ".join([message, *notes]),
         intrinsics=None if rig is None else rig.camera.intrinsics.copy(), intrinsics_std=intr_std,
-        refined_intrinsics=tuple(INTRINSICS[i] for i in intr_idx), names=names, pose_std=pose_std,
+        refined_intrinsics=tuple(problem.rig0.camera.intrinsic_names[i] for i in intr_idx), names=names, pose_std=pose_std,
         derived=derived, sigma_px=float(np.sqrt(2.0 * cost / (m - n))) if m > n else float("nan"), n_params=n,
         n_invalid=n_invalid, n_dropped=n_dropped, n_residual_calls=counts["calls"], solve_time_s=counts["time"],
         n_stages=counts["stages"],
@@ -794,7 +795,7 @@ def calibration_dict(result: CalibrationResult) -> dict:
         "jacobian": result.jacobian, "tr_solver": result.tr_solver,
     }
     if result.refined_intrinsics:
-        doc["intrinsics"] = {"names": list(INTRINSICS), "values": result.intrinsics, "std": result.intrinsics_std,
+        doc["intrinsics"] = {"names": list(RATIONAL_INTRINSICS[:len(result.intrinsics)]), "values": result.intrinsics, "std": result.intrinsics_std,
                              "refined": list(result.refined_intrinsics)}
     return doc
 

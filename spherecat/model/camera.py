@@ -1,4 +1,4 @@
-"""Pinhole camera with OpenCV's 5-term lens distortion.
+"""Pinhole camera with OpenCV's 5-term or 8-term (rational) lens distortion.
 
 Model
 -----
@@ -8,20 +8,34 @@ millimetres, camera centre at the origin) maps to a pixel ``(u, v)`` exactly as
 
     x, y = X / Z, Y / Z                                  normalised coordinates
     r2   = x**2 + y**2
-    xd   = x (1 + k1 r2 + k2 r2**2 + k3 r2**3) + 2 p1 x y + p2 (r2 + 2 x**2)
-    yd   = y (1 + k1 r2 + k2 r2**2 + k3 r2**3) + p1 (r2 + 2 y**2) + 2 p2 x y
+    R    = (1 + k1 r2 + k2 r2**2 + k3 r2**3) / (1 + k4 r2 + k5 r2**2 + k6 r2**3)
+    xd   = x R + 2 p1 x y + p2 (r2 + 2 x**2)
+    yd   = y R + p1 (r2 + 2 y**2) + 2 p2 x y
     u    = fx xd + skew yd + cx
     v    = fy yd + cy
+
+``dist`` is OpenCV's ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``: 4 or 5 terms give the
+polynomial model (k4 = k5 = k6 = 0, the denominator is 1 and is not evaluated), 8
+terms OpenCV's rational model (``CALIB_RATIONAL_MODEL``).
 
 ``K = [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` (pixels). Pixel centres sit at integer
 coordinates, so the image covers ``-0.5 <= u <= W - 0.5``, ``-0.5 <= v <= H - 0.5``.
 ``cv2.projectPoints`` itself ignores ``K[0, 1]``; here skew is honoured, as in
-``cv2.omnidir``. The intrinsics vector is ordered as :data:`INTRINSICS`.
+``cv2.omnidir``. The intrinsics vector (:attr:`Camera.intrinsics`, and the columns of
+every ``d_intrinsics``) is ordered as :data:`INTRINSICS`, the 5 pinhole terms then
+``dist`` in OpenCV's order; a rational camera extends it with k4, k5, k6
+(:data:`RATIONAL_INTRINSICS`). :attr:`Camera.intrinsic_names` names a camera's own.
 
 Shapes
 ------
 Points are ``(..., 3)``, pixels ``(..., 2)``, directions ``(..., 3)``; leading
 dimensions broadcast through. Jacobians are ``(..., out, in)``. Results are float64.
+
+Results
+-------
+:meth:`Camera.project` returns a :class:`CameraProjection`, :meth:`Camera.unproject`
+a :class:`Unprojection`: frozen dataclasses with a ``valid`` mask and the Jacobians
+(None unless ``jacobian=True``), the convention of :class:`spherecat.model.rig.Rig`.
 
 Failure modes (never exceptions, never silent numbers)
 -----------------------------------------------------
@@ -32,8 +46,8 @@ Failure modes (never exceptions, never silent numbers)
 - :meth:`Camera.unproject`: inverts the distortion by Newton's method on the 2x2 map
   ``(x, y) -> (xd, yd)``. Only the preimage on the lens's physical branch is returned:
   the one inside the radial fold, ``r < r_fold`` (:attr:`Camera.fold_radius`, the first
-  radius at which ``d(r (1 + k1 r2 + k2 r2**2 + k3 r2**3)) / dr`` vanishes), where the
-  2x2 Jacobian of the map has a positive determinant. A pixel is invalid (``valid``
+  radius at which ``d(r R(r2)) / dr`` vanishes, or the denominator of a rational R
+  does), where the 2x2 Jacobian of the map has a positive determinant. A pixel is invalid (``valid``
   False, direction and Jacobians NaN) when it is non-finite, when it has no such
   preimage (it lies beyond the image of the fold, or where the map folds over), or when
   Newton's method does not reach the residual tolerance within :data:`MAX_ITERATIONS`.
@@ -43,37 +57,144 @@ Failure modes (never exceptions, never silent numbers)
   Unprojection does not test the image bounds; use :meth:`Camera.in_image`.
 """
 
+from __future__ import annotations
+
+from dataclasses import dataclass
+
 import numpy as np
 
+from spherecat.model.arrays import BP_CHUNK, FP_CHUNK, as_array, as_float64, chunks
+
+#: Names of the intrinsics vector of a 4- or 5-term camera (a 4-term camera has k3 = 0).
 INTRINSICS = ("fx", "fy", "cx", "cy", "skew", "k1", "k2", "p1", "p2", "k3")
+#: Names of the intrinsics vector of an 8-term (rational) camera: INTRINSICS, then
+#: OpenCV's k4, k5, k6. Indices into INTRINSICS are the same in both.
+RATIONAL_INTRINSICS = INTRINSICS + ("k4", "k5", "k6")
 
 #: Newton iterations before a pixel is declared not converged.
 MAX_ITERATIONS = 30
 #: Step halvings that keep a Newton iterate inside the physical branch.
 MAX_HALVINGS = 12
-#: Points per internal block (keeps the working set in cache).
-_BLOCK = 16384
 _EPS = np.finfo(np.float64).eps
+_UNSUPPORTED = {12: "thin-prism (s1..s4)", 14: "tilted-sensor (s1..s4, taux, tauy)"}
 
 
-def _as_points(value, name, last):
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0 or arr.shape[-1] != last:
-        raise ValueError(f"{name}: expected shape (..., {last}), got {arr.shape}")
-    return arr
+@dataclass(frozen=True)
+class CameraProjection:
+    """Result of :meth:`Camera.project`.
 
-
-def _radial_fold(k1, k2, k3):
-    """Smallest r2 > 0 where d(r R(r2))/dr = 1 + 3 k1 r2 + 5 k2 r2^2 + 7 k3 r2^3 vanishes.
-
-    Solved for w = 1/r2, a monic cubic, so that a negligible k3 does not wreck the
-    companion matrix. Nearly real roots count as real: a fold that only just fails to
-    touch zero is treated as one, which errs on the safe side.
+    Attributes
+    ----------
+    pixels : (..., 2)
+        Pixels; NaN where not ``valid``.
+    valid : (...) bool
+        The point is finite and in front of the camera (``Z > 0``), and its pixel is
+        finite.
+    d_points : (..., 2, 3) or None
+        d pixels / d points (only with ``jacobian=True``); NaN where not valid.
+    d_intrinsics : (..., 2, n) or None
+        d pixels / d intrinsics, columns ordered as :attr:`Camera.intrinsic_names`
+        (n = 10, or 13 for a rational camera); NaN where not valid.
     """
-    roots = np.roots([1.0, 3.0 * k1, 5.0 * k2, 7.0 * k3])
+
+    pixels: np.ndarray
+    valid: np.ndarray
+    d_points: np.ndarray | None = None
+    d_intrinsics: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Unprojection:
+    """Result of :meth:`Camera.unproject`.
+
+    Attributes
+    ----------
+    direction : (..., 3)
+        Unit viewing directions with ``z > 0``; NaN where not ``valid``.
+    valid : (...) bool
+        False for non-finite pixels, pixels beyond the image of the distortion fold
+        and pixels where Newton's method did not converge (see the module docstring).
+    d_pixels : (..., 3, 2) or None
+        d direction / d pixels (only with ``jacobian=True``); NaN where not valid.
+    d_intrinsics : (..., 3, n) or None
+        d direction / d intrinsics, columns ordered as :attr:`Camera.intrinsic_names`.
+    """
+
+    direction: np.ndarray
+    valid: np.ndarray
+    d_pixels: np.ndarray | None = None
+    d_intrinsics: np.ndarray | None = None
+
+
+def _positive_roots(ascending):
+    """Positive real roots s of the polynomial sum_i a_i s^i with a_0 = 1.
+
+    Solved for w = 1/s, a monic polynomial, so that negligible high-order terms do not
+    wreck the companion matrix. Nearly real roots count as real: a fold that only just
+    fails to touch zero is treated as one, which errs on the safe side.
+    """
+    roots = np.roots(ascending)
     w = roots[np.abs(roots.imag) <= 1e-6 * np.abs(roots)].real
-    w = w[w > 0]
-    return 1.0 / float(w.max()) if w.size else np.inf
+    return 1.0 / w[w > 0]
+
+
+def _radial_fold(dist):
+    """Smallest r2 > 0 where d(r R(r2))/dr vanishes, or the denominator of R does, and
+    whether it is that pole.
+
+    With R = N/D: d(r R)/dr = (N D + 2 r2 (N' D - N D')) / D^2; for the polynomial model
+    (D = 1) the numerator is 1 + 3 k1 r2 + 5 k2 r2^2 + 7 k3 r2^3.
+    """
+    k1, k2, k3 = dist[0], dist[1], dist[4]
+    if dist.size == 5:
+        folds, poles = _positive_roots([1.0, 3.0 * k1, 5.0 * k2, 7.0 * k3]), ()
+    else:
+        P = np.polynomial.polynomial
+        num, den = np.array([1.0, k1, k2, k3]), np.array([1.0, *dist[5:8]])
+        folds = _positive_roots(P.polyadd(P.polymul(num, den), P.polymulx(2.0 * P.polysub(
+            P.polymul(P.polyder(num), den), P.polymul(num, P.polyder(den))))))
+        poles = _positive_roots(den)
+    first_fold = float(np.min(folds)) if len(folds) else np.inf
+    first_pole = float(np.min(poles)) if len(poles) else np.inf
+    return min(first_fold, first_pole), first_pole < first_fold
+
+
+def _reach(dist, fold_r2, at_pole):
+    """Bound on |D(x, y)| over the physical branch r2 < fold_r2.
+
+    On the branch r R(r2) increases, and the tangential vector has norm at most
+    3 (|p1| + |p2|) r2, so |D| <= r_fold R(r_fold^2) + 3 (|p1| + |p2|) r_fold^2; R has no
+    bound where the branch ends at a pole of a rational R.
+    """
+    if at_pole or fold_r2 == np.inf:
+        return np.inf
+    k1, k2, p1, p2, k3 = dist[:5]
+    radial = 1.0 + fold_r2 * (k1 + fold_r2 * (k2 + fold_r2 * k3))
+    if dist.size == 8:
+        k4, k5, k6 = dist[5:]
+        radial /= 1.0 + fold_r2 * (k4 + fold_r2 * (k5 + fold_r2 * k6))
+    return float(fold_r2 ** 0.5 * radial + 3.0 * (abs(p1) + abs(p2)) * fold_r2)
+
+
+def _checked_dist(dist):
+    """dist as a (5,) or (8,) float64 vector; ValueError naming ``dist``."""
+    if dist is None:
+        return np.zeros(5)
+    d = as_float64(dist, "dist", items=True)
+    if d.ndim > 2 or (d.ndim == 2 and 1 not in d.shape):
+        raise ValueError(f"dist: expected a vector, got shape {d.shape}")
+    d = d.ravel()
+    if d.size in _UNSUPPORTED:
+        raise ValueError(
+            f"dist: {d.size} terms is OpenCV's {_UNSUPPORTED[d.size]} model, which is not "
+            "supported; give 4, 5 or 8 terms (k1, k2, p1, p2[, k3[, k4, k5, k6]])")
+    if d.size not in (4, 5, 8):
+        raise ValueError(
+            f"dist: expected 4, 5 or 8 terms (k1, k2, p1, p2[, k3[, k4, k5, k6]]), "
+            f"got {d.size}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError("dist: entries must be finite")
+    return np.concatenate([d, np.zeros(5 - d.size)]) if d.size < 5 else d.copy()
 
 
 class Camera:
@@ -83,9 +204,9 @@ class Camera:
     ----------
     K : array_like, (3, 3)
         ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` in pixels; ``fx, fy > 0``.
-    dist : array_like of 4 or 5 numbers, or None
-        OpenCV ``(k1, k2, p1, p2[, k3])``; None means no distortion. OpenCV's 8, 12
-        and 14-term models are not supported.
+    dist : array_like of 4, 5 or 8 numbers, or None
+        OpenCV ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``; None means no distortion.
+        OpenCV's 12 and 14-term models are not supported (ValueError naming ``dist``).
     size : (int, int)
         ``(width, height)`` in pixels.
 
@@ -96,7 +217,7 @@ class Camera:
                  "_fold_r2")
 
     def __init__(self, K, dist=None, size=None):
-        K = np.array(K, dtype=np.float64)
+        K = as_float64(K, "K", items=True).copy()
         if K.shape != (3, 3):
             raise ValueError(f"K: expected a 3x3 matrix, got shape {K.shape}")
         if not np.all(np.isfinite(K)):
@@ -106,22 +227,7 @@ class Camera:
         if K[1, 0] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)):
             raise ValueError("K: must have the form [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]")
 
-        if dist is None:
-            d = np.zeros(5)
-        else:
-            d = np.array(dist, dtype=np.float64)
-            if d.ndim > 2 or (d.ndim == 2 and 1 not in d.shape):
-                raise ValueError(f"dist: expected a vector, got shape {d.shape}")
-            d = d.ravel()
-            if d.size in (8, 12, 14):
-                raise ValueError(
-                    f"dist: {d.size} terms is OpenCV's rational/thin-prism/tilted model, "
-                    "which is not supported; give (k1, k2, p1, p2, k3)")
-            if d.size not in (4, 5):
-                raise ValueError(f"dist: expected (k1, k2, p1, p2[, k3]), got {d.size} values")
-            if not np.all(np.isfinite(d)):
-                raise ValueError("dist: entries must be finite")
-            d = np.concatenate([d, np.zeros(5 - d.size)])
+        d = _checked_dist(dist)
 
         if size is None:
             raise ValueError("size: required, (width, height) in pixels")
@@ -144,20 +250,17 @@ class Camera:
         self._intrinsics = intrinsics
         self._coef = _coefficients(d)
         self._distorted = bool(np.any(d != 0))
-        fold_r2 = _radial_fold(d[0], d[1], d[4])
-        # On the branch r < r_fold, |D(x, y)| <= r_fold R(r_fold^2) + 3 (|p1| + |p2|) r_fold^2:
-        # r R(r^2) increases there, and the tangential vector has norm <= 3 (|p1| + |p2|) r^2.
-        self._reach = np.inf if fold_r2 == np.inf else float(
-            fold_r2 ** 0.5 * (1.0 + fold_r2 * (d[0] + fold_r2 * (d[1] + fold_r2 * d[4])))
-            + 3.0 * (abs(d[2]) + abs(d[3])) * fold_r2)
+        fold_r2, at_pole = _radial_fold(d)
+        self._reach = _reach(d, fold_r2, at_pole)
         self._fold_r2 = fold_r2
 
     @classmethod
     def from_intrinsics(cls, intrinsics, size):
-        """Build a camera from the (10,) vector ordered as :data:`INTRINSICS`."""
-        vec = np.asarray(intrinsics, dtype=np.float64)
-        if vec.shape != (len(INTRINSICS),):
-            raise ValueError(f"intrinsics: expected shape (10,), got {vec.shape}")
+        """Build a camera from the (10,) vector ordered as :data:`INTRINSICS`, or the
+        (13,) one of a rational camera (:data:`RATIONAL_INTRINSICS`)."""
+        vec = as_float64(intrinsics, "intrinsics")
+        if vec.shape not in ((len(INTRINSICS),), (len(RATIONAL_INTRINSICS),)):
+            raise ValueError(f"intrinsics: expected shape (10,) or (13,), got {vec.shape}")
         fx, fy, cx, cy, skew = vec[:5]
         K = [[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
         return cls(K, vec[5:], size)
@@ -171,12 +274,16 @@ class Camera:
         object.__setattr__(self, name, value)
 
     K = property(lambda self: self._K, doc="(3, 3) intrinsic matrix, pixels.")
-    dist = property(lambda self: self._dist, doc="(5,) distortion (k1, k2, p1, p2, k3).")
+    dist = property(lambda self: self._dist,
+                    doc="(5,) distortion (k1, k2, p1, p2, k3), or (8,) with k4, k5, k6.")
     size = property(lambda self: self._size, doc="(width, height) in pixels.")
     width = property(lambda self: self._size[0], doc="Image width, pixels.")
     height = property(lambda self: self._size[1], doc="Image height, pixels.")
     intrinsics = property(lambda self: self._intrinsics,
-                          doc="(10,) intrinsics in the order of INTRINSICS.")
+                          doc="(10,) or (13,) intrinsics in the order of intrinsic_names.")
+    intrinsic_names = property(
+        lambda self: RATIONAL_INTRINSICS if self._dist.size == 8 else INTRINSICS,
+        doc="Names of the intrinsics: INTRINSICS, or RATIONAL_INTRINSICS for 8 terms.")
     fold_radius = property(lambda self: float(np.sqrt(self._fold_r2)),
                            doc="Normalised radius of the radial fold (inf if none).")
 
@@ -199,44 +306,32 @@ class Camera:
 
     # ------------------------------------------------------------------ projection
 
-    def project(self, points_cam, jacobian=False):
-        """Project camera-frame points to pixels.
+    def project(self, points_cam, jacobian=False) -> CameraProjection:
+        """Project camera-frame points (..., 3), mm (any unit works: only ratios matter),
+        to pixels.
 
-        Parameters
-        ----------
-        points_cam : array_like, (..., 3)
-            Points in the camera frame, mm (any unit works: only ratios matter).
-        jacobian : bool
-            Also return the analytic derivatives.
-
-        Returns
-        -------
-        pixels : (..., 2)
-            NaN where ``Z <= 0`` or the point is not finite.
-        d_points : (..., 2, 3)
-            d pixels / d points (only with ``jacobian=True``).
-        d_intrinsics : (..., 2, 10)
-            d pixels / d intrinsics, columns ordered as :data:`INTRINSICS`.
+        Returns a :class:`CameraProjection`; with ``jacobian=True`` it also holds
+        d pixels / d points and d pixels / d intrinsics.
         """
-        pts = _as_points(points_cam, "points_cam", 3)
+        pts = as_array(points_cam, "points_cam", 3)
         shape = pts.shape[:-1]
         pts = pts.reshape(-1, 3)
-        n = pts.shape[0]
+        n, m = pts.shape[0], self._intrinsics.size
         pix = np.empty((n, 2))
+        valid = np.empty(n, dtype=bool)
         d_pts = np.empty((n, 2, 3)) if jacobian else None
-        d_int = np.zeros((n, 2, 10)) if jacobian else None
+        d_int = np.zeros((n, 2, m)) if jacobian else None
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for lo in range(0, n, _BLOCK):
-                hi = min(lo + _BLOCK, n)
-                self._project_block(pts[lo:hi], pix[lo:hi],
-                                    d_pts[lo:hi] if jacobian else None,
-                                    d_int[lo:hi] if jacobian else None)
-        if not jacobian:
-            return pix.reshape(shape + (2,))
-        return pix.reshape(shape + (2,)), d_pts.reshape(shape + (2, 3)), \
-            d_int.reshape(shape + (2, 10))
+            for part in chunks(n, FP_CHUNK):
+                self._project_block(pts[part], pix[part], valid[part],
+                                    d_pts[part] if jacobian else None,
+                                    d_int[part] if jacobian else None)
+        return CameraProjection(
+            pix.reshape(shape + (2,)), valid.reshape(shape),
+            None if d_pts is None else d_pts.reshape(shape + (2, 3)),
+            None if d_int is None else d_int.reshape(shape + (2, m)))
 
-    def _project_block(self, pts, pix, d_pts, d_int):
+    def _project_block(self, pts, pix, valid, d_pts, d_int):
         """Project one block (m, 3) into the output views (d_int arrives zeroed)."""
         fx, fy, cx, cy, s = self._intrinsics[:5]
         X, Y, Z = pts[:, 0], pts[:, 1], pts[:, 2]
@@ -252,8 +347,8 @@ class Camera:
             j00, j01, j11 = 1.0, 0.0, 1.0
         pix[:, 0] = fx * xd + s * yd + cx
         pix[:, 1] = fy * yd + cy
-        bad = np.flatnonzero(~((Z > 0) & (Z < np.inf) & np.isfinite(pix[:, 0])
-                               & np.isfinite(pix[:, 1])))
+        valid[:] = (Z > 0) & (Z < np.inf) & np.isfinite(pix[:, 0]) & np.isfinite(pix[:, 1])
+        bad = np.flatnonzero(~valid)
         pix[bad] = np.nan
         if d_pts is None:
             return
@@ -273,7 +368,7 @@ class Camera:
         d_int[:, 0, 4] = yd
         d_int[:, 1, 1] = yd
         d_int[:, 1, 3] = 1.0
-        for col, gx, gy in _distortion_gradients(x, y):
+        for col, gx, gy in _distortion_gradients(x, y, self._coef):
             d_int[:, 0, col] = fx * gx + s * gy
             d_int[:, 1, col] = fy * gy
         d_pts[bad] = np.nan
@@ -287,7 +382,7 @@ class Camera:
 
         points_cam : array_like (..., 3) -> bool (...)
         """
-        pts = _as_points(points_cam, "points_cam", 3)
+        pts = as_array(points_cam, "points_cam", 3)
         X, Y, Z = pts[..., 0], pts[..., 1], pts[..., 2]
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             x, y = X / Z, Y / Z
@@ -303,52 +398,36 @@ class Camera:
 
         pixels : array_like (..., 2) -> bool (...)
         """
-        pix = _as_points(pixels, "pixels", 2)
+        pix = as_array(pixels, "pixels", 2)
         u, v = pix[..., 0], pix[..., 1]
         return (u >= -0.5) & (u <= self._size[0] - 0.5) & (v >= -0.5) & (v <= self._size[1] - 0.5)
 
     # ---------------------------------------------------------------- unprojection
 
-    def unproject(self, pixels, jacobian=False):
-        """Unit viewing directions of pixels: the inverse of :meth:`project`.
+    def unproject(self, pixels, jacobian=False) -> Unprojection:
+        """Unit viewing directions of pixels (..., 2) (integer = pixel centre): the
+        inverse of :meth:`project`.
 
-        Parameters
-        ----------
-        pixels : array_like, (..., 2)
-            Pixel coordinates (integer = pixel centre).
-        jacobian : bool
-            Also return the analytic derivatives.
-
-        Returns
-        -------
-        directions : (..., 3)
-            Unit vectors with ``z > 0``; NaN where invalid.
-        valid : (...) bool
-            False for non-finite pixels, pixels beyond the image of the distortion fold
-            and pixels where Newton's method did not converge (see the module docstring).
-        d_pixels : (..., 3, 2)
-            d directions / d pixels (only with ``jacobian=True``).
-        d_intrinsics : (..., 3, 10)
-            d directions / d intrinsics, columns ordered as :data:`INTRINSICS`.
+        Returns an :class:`Unprojection`; with ``jacobian=True`` it also holds
+        d direction / d pixels and d direction / d intrinsics.
         """
-        pix = _as_points(pixels, "pixels", 2)
+        pix = as_array(pixels, "pixels", 2)
         shape = pix.shape[:-1]
         pix = pix.reshape(-1, 2)
-        n = pix.shape[0]
+        n, m = pix.shape[0], self._intrinsics.size
         dirs = np.empty((n, 3))
         valid = np.empty(n, dtype=bool)
         d_pix = np.empty((n, 3, 2)) if jacobian else None
-        d_int = np.empty((n, 3, 10)) if jacobian else None
+        d_int = np.empty((n, 3, m)) if jacobian else None
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for lo in range(0, n, _BLOCK):
-                hi = min(lo + _BLOCK, n)
-                self._unproject_block(pix[lo:hi], dirs[lo:hi], valid[lo:hi],
-                                      d_pix[lo:hi] if jacobian else None,
-                                      d_int[lo:hi] if jacobian else None)
-        if not jacobian:
-            return dirs.reshape(shape + (3,)), valid.reshape(shape)
-        return dirs.reshape(shape + (3,)), valid.reshape(shape), \
-            d_pix.reshape(shape + (3, 2)), d_int.reshape(shape + (3, 10))
+            for part in chunks(n, BP_CHUNK):
+                self._unproject_block(pix[part], dirs[part], valid[part],
+                                      d_pix[part] if jacobian else None,
+                                      d_int[part] if jacobian else None)
+        return Unprojection(
+            dirs.reshape(shape + (3,)), valid.reshape(shape),
+            None if d_pix is None else d_pix.reshape(shape + (3, 2)),
+            None if d_int is None else d_int.reshape(shape + (3, m)))
 
     def _unproject_block(self, pix, dirs, valid, d_pix, d_int):
         """Unproject one block (m, 2) into the output views."""
@@ -388,7 +467,7 @@ class Camera:
         g = ((1.0 - dx * dx) * inv_norm, -dx * dy * inv_norm,
              -dx * dy * inv_norm, (1.0 - dy * dy) * inv_norm,
              -inv_norm * dx * inv_norm, -inv_norm * dy * inv_norm)
-        dk = _distortion_gradients(x, y)
+        dk = _distortion_gradients(x, y, self._coef)
         for row in range(3):
             g0, g1 = g[2 * row], g[2 * row + 1]
             h0 = g0 * i00 + g1 * i01
@@ -416,7 +495,9 @@ class Camera:
         """
         coef = self._coef
         fold_r2 = self._fold_r2
-        k1, k2 = coef[0], coef[1]
+        # The radial series of a rational R = N/D: 1 + K1 r2 + K2 r2^2 + O(r2^3).
+        k1 = coef[0] - (coef[12] if len(coef) > 12 else 0.0)
+        k2 = coef[1] - (coef[13] + coef[12] * k1 if len(coef) > 12 else 0.0)
         m = xd.shape[0]
         out_x, out_y = np.full(m, np.nan), np.full(m, np.nan)
         ok = np.zeros(m, dtype=bool)
@@ -495,10 +576,28 @@ class Camera:
 
 
 def _coefficients(dist):
-    """Constants of :func:`_distort`, folded once per camera."""
-    k1, k2, p1, p2, k3 = (float(v) for v in dist)
-    return (k1, k2, k3, 2.0 * k1, 4.0 * k2, 6.0 * k3, p1, p2, 2.0 * p1, 2.0 * p2,
+    """Constants of :func:`_distort`, folded once per camera; 6 more for k4, k5, k6."""
+    k1, k2, p1, p2, k3 = (float(v) for v in dist[:5])
+    coef = (k1, k2, k3, 2.0 * k1, 4.0 * k2, 6.0 * k3, p1, p2, 2.0 * p1, 2.0 * p2,
             4.0 * p1, 4.0 * p2)
+    if dist.size == 8:
+        k4, k5, k6 = (float(v) for v in dist[5:])
+        coef += (k4, k5, k6, 2.0 * k4, 4.0 * k5, 6.0 * k6)
+    return coef
+
+
+def _radial(r2, coef):
+    """The radial factor R(r2) and 2 dR/dr2; a rational R = N/D when coef has 18 terms."""
+    k1, k2, k3, c1, c2, c3 = coef[:6]
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = c1 + r2 * (c2 + r2 * c3)
+    if len(coef) == 12:
+        return radial, g
+    k4, k5, k6, c4, c5, c6 = coef[12:]
+    inv = 1.0 / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    radial = radial * inv
+    # 2 d(N/D)/dr2 = (2 N' - R 2 D') / D
+    return radial, (g - radial * (c4 + r2 * (c5 + r2 * c6))) * inv
 
 
 def _distort(x, y, coef):
@@ -507,11 +606,10 @@ def _distort(x, y, coef):
     Returns xd, yd and the entries (j00, j01, j11) of the symmetric d(xd, yd)/d(x, y).
     Uses xd = x (R + 2 p1 y + 2 p2 x) + p2 r2, the OpenCV formula regrouped.
     """
-    k1, k2, k3, c1, c2, c3, p1, p2, q1, q2, f1, f2 = coef
+    p1, p2, q1, q2, f1, f2 = coef[6:12]
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    g = c1 + r2 * (c2 + r2 * c3)          # 2 dR/dr2
+    radial, g = _radial(r2, coef)         # g = 2 dR/dr2
     b = radial + (q1 * y + q2 * x)
     xd = x * b + p2 * r2
     yd = y * b + p1 * r2
@@ -523,29 +621,52 @@ def _distort(x, y, coef):
 
 def _distort_only(x, y, coef):
     """xd, yd of :func:`_distort` without the Jacobian."""
-    k1, k2, k3, _, _, _, p1, p2, q1, q2, _, _ = coef
+    k1, k2, k3, _, _, _, p1, p2, q1, q2 = coef[:10]
     r2 = x * x + y * y
-    b = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)) + (q1 * y + q2 * x)
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if len(coef) > 12:
+        k4, k5, k6 = coef[12:15]
+        radial = radial / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    b = radial + (q1 * y + q2 * x)
     return x * b + p2 * r2, y * b + p1 * r2
 
 
 def _term_size(x, y, dist):
-    """Size of the terms summed in D(x, y): the scale of its rounding error."""
-    k1, k2, p1, p2, k3 = np.abs(dist)
+    """Size of the terms summed in D(x, y): the scale of its rounding error.
+
+    For a rational R = N/D the roundings of N and of D - 1 (its 1 is exact) both
+    scale with |x R|, so the size is (|x| + |y|) (|N| + |R| (|D| - 1)) / D in terms of
+    the sums of the absolute terms |N|, |D|.
+    """
+    k1, k2, p1, p2, k3 = np.abs(dist[:5])
     r2 = x * x + y * y
-    return (np.abs(x) + np.abs(y)) * (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) \
-        + 3.0 * (p1 + p2) * r2
+    size = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if dist.size == 8:
+        k4, k5, k6 = dist[5:]
+        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        num = 1.0 + r2 * (dist[0] + r2 * (dist[1] + r2 * dist[4]))
+        extra = r2 * (abs(k4) + r2 * (abs(k5) + r2 * abs(k6)))
+        size = (size + np.abs(num / den) * extra) / np.abs(den)
+    return (np.abs(x) + np.abs(y)) * size + 3.0 * (p1 + p2) * r2
 
 
-def _distortion_gradients(x, y):
-    """Columns of d(xd, yd)/d(k1, k2, p1, p2, k3): (intrinsics index, d xd, d yd)."""
+def _distortion_gradients(x, y, coef):
+    """Columns of d(xd, yd)/d(k1, k2, p1, p2, k3[, k4, k5, k6]):
+    (intrinsics index, d xd, d yd)."""
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     r4 = r2 * r2
-    return (
-        (5, x * r2, y * r2),
-        (6, x * r4, y * r4),
-        (7, 2.0 * xy, r2 + 2.0 * yy),
-        (8, r2 + 2.0 * xx, 2.0 * xy),
-        (9, x * r4 * r2, y * r4 * r2),
-    )
+    r6 = r4 * r2
+    tangential = ((7, 2.0 * xy, r2 + 2.0 * yy), (8, r2 + 2.0 * xx, 2.0 * xy))
+    if len(coef) == 12:
+        return ((5, x * r2, y * r2), (6, x * r4, y * r4)) + tangential \
+            + ((9, x * r4 * r2, y * r4 * r2),)
+    radial, _ = _radial(r2, coef)
+    k4, k5, k6 = coef[12:15]
+    inv = 1.0 / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    # dR/dk_i = r2^i / D for the numerator, -R r2^i / D for the denominator.
+    xi, yi = x * inv, y * inv
+    xr, yr = -xi * radial, -yi * radial
+    return ((5, xi * r2, yi * r2), (6, xi * r4, yi * r4)) + tangential + (
+        (9, xi * r6, yi * r6), (10, xr * r2, yr * r2), (11, xr * r4, yr * r4),
+        (12, xr * r6, yr * r6))

@@ -67,7 +67,7 @@ def project_reference(points, camera, mirror, dps: int = 50) -> ReferenceProject
     pixels = np.full((n, 2), np.nan)
     vis = status == Status.VISIBLE
     if vis.any():
-        pixels[vis] = camera.project(refl[vis])
+        pixels[vis] = camera.project(refl[vis]).pixels
     return ReferenceProjection(pixels, refl, status, resid)
 
 

@@ -5,8 +5,10 @@
 Millimetres, camera frame (OpenCV: x right, y down, z forward, camera centre at the
 origin), pixel centres at integer coordinates. Shapes broadcast like numpy: points
 (..., 3), pixels (..., 2), Jacobians (..., out, in). Mirror derivatives are w.r.t.
-``(cx, cy, cz, r)``, intrinsics derivatives in the order of
-:data:`spherecat.model.camera.INTRINSICS`.
+``(cx, cy, cz, r)``, intrinsics derivatives in the order of the camera's
+:attr:`~spherecat.model.camera.Camera.intrinsic_names` (n = 10, or 13 for a rational
+camera). Results are frozen dataclasses, as :meth:`Camera.project` and
+:meth:`Camera.unproject` return.
 
 Both directions compose the mirror geometry (:mod:`spherecat.model.backproject`,
 :mod:`spherecat.model.project`) with :meth:`Camera.unproject` / :meth:`Camera.project`, and
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spherecat.model.arrays import BP_CHUNK, FP_CHUNK, as_array
+from spherecat.model.arrays import BP_CHUNK, FP_CHUNK, as_array, chunks
 from spherecat.model.backproject import reflect_directions
 from spherecat.model.camera import Camera
 from spherecat.model.mirror import SphericalMirror
@@ -52,7 +54,7 @@ class Rays:
         False where the pixel does not unproject or its viewing ray misses the mirror.
     d_origin_d_mirror, d_direction_d_mirror : (..., 3, 4)
     d_origin_d_pixels, d_direction_d_pixels : (..., 3, 2)
-    d_origin_d_intrinsics, d_direction_d_intrinsics : (..., 3, 10)
+    d_origin_d_intrinsics, d_direction_d_intrinsics : (..., 3, n)
         Only with ``jacobian=True`` (None otherwise); NaN where not valid.
     """
 
@@ -87,7 +89,7 @@ class Projection:
     d_points : (..., 2, 3)
     d_mirror : (..., 2, 4)
         w.r.t. (cx, cy, cz, r).
-    d_intrinsics : (..., 2, 10)
+    d_intrinsics : (..., 2, n)
         Only with ``jacobian=True`` (None otherwise); NaN where not valid.
     """
 
@@ -163,39 +165,38 @@ class Rig:
         pix = as_array(pixels, "pixels", 2)
         shape = pix.shape[:-1]
         flat = pix.reshape(-1, 2)
-        n = flat.shape[0]
+        n, m = flat.shape[0], self._camera.intrinsics.size
         out = {"origin": (3,), "direction": (3,), "valid": ()}
         if jacobian:
             out.update(d_origin_d_mirror=(3, 4), d_direction_d_mirror=(3, 4),
                        d_origin_d_pixels=(3, 2), d_direction_d_pixels=(3, 2),
-                       d_origin_d_intrinsics=(3, 10), d_direction_d_intrinsics=(3, 10))
+                       d_origin_d_intrinsics=(3, m), d_direction_d_intrinsics=(3, m))
         res = {k: np.empty((n,) + v, dtype=bool if k == "valid" else np.float64)
                for k, v in out.items()}
         # Chunks keep every temporary, the camera's included, in cache.
-        for lo in range(0, n, BP_CHUNK):
-            hi = min(lo + BP_CHUNK, n)
+        for part in chunks(n, BP_CHUNK):
             if jacobian:
-                for k, v in self._backproject_chunk(flat[lo:hi]).items():
-                    res[k][lo:hi] = v
+                for k, v in self._backproject_chunk(flat[part]).items():
+                    res[k][part] = v
             else:
-                dirs, ok = self._camera.unproject(flat[lo:hi])
-                reflect_directions(dirs, self._mirror, out=(
-                    res["origin"][lo:hi], res["direction"][lo:hi], res["valid"][lo:hi]))
-                res["valid"][lo:hi] &= ok
+                cam = self._camera.unproject(flat[part])
+                reflect_directions(cam.direction, self._mirror, out=(
+                    res["origin"][part], res["direction"][part], res["valid"][part]))
+                res["valid"][part] &= cam.valid
         return Rays(**{k: v.reshape(shape + out[k]) for k, v in res.items()})
 
     def _backproject_chunk(self, pix):
-        dirs, ok, dp_dpix, dp_dint = self._camera.unproject(pix, jacobian=True)
-        rays = reflect_directions(dirs, self._mirror, jacobian=True)
+        cam = self._camera.unproject(pix, jacobian=True)
+        rays = reflect_directions(cam.direction, self._mirror, jacobian=True)
         dS, dP = rays.d_origin_d_direction, rays.d_direction_d_direction
         return {
-            "origin": rays.origin, "direction": rays.direction, "valid": rays.valid & ok,
+            "origin": rays.origin, "direction": rays.direction, "valid": rays.valid & cam.valid,
             "d_origin_d_mirror": rays.d_origin_d_mirror,
             "d_direction_d_mirror": rays.d_direction_d_mirror,
-            "d_origin_d_pixels": dS @ dp_dpix,
-            "d_direction_d_pixels": dP @ dp_dpix,
-            "d_origin_d_intrinsics": dS @ dp_dint,
-            "d_direction_d_intrinsics": dP @ dp_dint,
+            "d_origin_d_pixels": dS @ cam.d_pixels,
+            "d_direction_d_pixels": dP @ cam.d_pixels,
+            "d_origin_d_intrinsics": dS @ cam.d_intrinsics,
+            "d_direction_d_intrinsics": dP @ cam.d_intrinsics,
         }
 
     # ------------------------------------------------------------------- forward
@@ -209,17 +210,16 @@ class Rig:
         pts = as_array(points, "points", 3)
         shape = pts.shape[:-1]
         flat = pts.reshape(-1, 3)
-        n = flat.shape[0]
+        n, m = flat.shape[0], self._camera.intrinsics.size
         out = {"pixels": ((2,), np.float64), "reflection": ((3,), np.float64),
                "valid": ((), bool), "status": ((), np.int8), "in_image": ((), bool)}
         if jacobian:
             out.update(d_points=((2, 3), np.float64), d_mirror=((2, 4), np.float64),
-                       d_intrinsics=((2, 10), np.float64))
+                       d_intrinsics=((2, m), np.float64))
         res = {k: np.empty((n,) + tail, dtype=dt) for k, (tail, dt) in out.items()}
-        for lo in range(0, n, FP_CHUNK):
-            hi = min(lo + FP_CHUNK, n)
-            for k, v in self._project_chunk(flat[lo:hi], jacobian).items():
-                res[k][lo:hi] = v
+        for part in chunks(n, FP_CHUNK):
+            for k, v in self._project_chunk(flat[part], jacobian).items():
+                res[k][part] = v
         return Projection(**{k: v.reshape(shape + out[k][0]) for k, v in res.items()})
 
     def _project_chunk(self, pts, jacobian):
@@ -227,10 +227,8 @@ class Rig:
         S = refl.point
         status = refl.status
         cam = self._camera
-        if jacobian:
-            pixels, dpix_dS, d_int = cam.project(S, jacobian=True)
-        else:
-            pixels = cam.project(S)
+        seen = cam.project(S, jacobian=jacobian)
+        pixels = seen.pixels
         visible = self._unfolded(pixels, S, status == Status.VISIBLE, status)
         # NaN unless visible: 0/0 is NaN, an arithmetic mask instead of a masked write.
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -240,20 +238,20 @@ class Rig:
                "in_image": visible & cam.in_image(pixels)}
         if jacobian:
             nan = nan[:, None, None]
-            res["d_points"] = dpix_dS @ refl.d_points + nan
-            res["d_mirror"] = dpix_dS @ refl.d_mirror + nan
-            res["d_intrinsics"] = d_int + nan
+            res["d_points"] = seen.d_points @ refl.d_points + nan
+            res["d_mirror"] = seen.d_points @ refl.d_mirror + nan
+            res["d_intrinsics"] = seen.d_intrinsics + nan
         return res
 
     def _unfolded(self, pixels, S, visible, status):
         """Mask of visible points whose pixel unprojects back to S; marks CAMERA_FOLD."""
         if not np.any(self._camera.dist != 0) or not np.any(visible):
             return visible
-        dirs, ok = self._camera.unproject(pixels[visible])
+        back = self._camera.unproject(pixels[visible])
         Sv = S[visible]
         unit = Sv / np.linalg.norm(Sv, axis=-1, keepdims=True)
         with np.errstate(invalid="ignore"):
-            same = ok & (np.linalg.norm(dirs - unit, axis=-1) <= _FOLD_TOL)
+            same = back.valid & (np.linalg.norm(back.direction - unit, axis=-1) <= _FOLD_TOL)
         folded = np.zeros_like(visible)
         folded[visible] = ~same
         status[folded] = Status.CAMERA_FOLD

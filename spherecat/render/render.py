@@ -436,7 +436,7 @@ def board_directly_visible(scene, pose) -> bool:
     """True when the camera sees part of the board itself, not only its reflection:
     a board sample in front of the camera, inside the image and not behind the mirror."""
     points = pose.transform(board_samples(scene.board))
-    pixels = scene.camera.project(points)
+    pixels = scene.camera.project(points).pixels
     seen = np.all(np.isfinite(pixels), axis=-1) & scene.camera.in_image(pixels) & (points[:, 2] > 0)
     if not np.any(seen):
         return False

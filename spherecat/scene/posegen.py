@@ -371,7 +371,7 @@ def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Gene
     psi = rng.uniform(0.0, 2 * np.pi, BATCH)
     spread = rng.uniform(-1.0, 1.0, BATCH)
 
-    pixels = rig.camera.project(frame.ray(radial, phi))
+    pixels = rig.camera.project(frame.ray(radial, phi)).pixels
     rays = rig.backproject(pixels)
     S = np.where(np.asarray(rays.valid)[:, None], np.asarray(rays.origin), np.nan)
     P = np.asarray(rays.direction)
