@@ -2,7 +2,8 @@
 distortion formula.
 
 References used here, none of which share code with spherecat.model.camera:
-- cv2.projectPoints (OpenCV's pinhole + 5-term distortion; it ignores K[0, 1]);
+- cv2.projectPoints (OpenCV's pinhole + 5-term or 8-term rational distortion; it
+  ignores K[0, 1]);
 - cv2.omnidir.projectPoints with xi = 0, which is the same pinhole model with skew
   (but only four distortion terms, no k3);
 - cv2.projectPoints with an identity K followed by the 3x3 matrix product with K, for
@@ -56,9 +57,9 @@ def cv2_pixels(cam, points):
 
 
 def _distort_reference(x, y, dist):
-    k1, k2, p1, p2, k3 = dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = (*dist, 0.0, 0.0, 0.0)[:8]
     r2 = x * x + y * y
-    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
     return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
             y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
 
@@ -520,3 +521,124 @@ def test_property_round_trip_on_the_lens_branch(case):
     assert np.max(np.abs(cv2_pixels(cam, dirs) - pix)) <= 1e-10 * max(1.0, np.abs(pix).max() / 1e4)
     truth = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     assert np.max(np.abs(dirs - truth)) <= 1e-9
+
+
+# ------------------------------------------- the 8-term rational model (issue 11 item 3)
+
+# OpenCV's CALIB_RATIONAL_MODEL: a wide-angle lens (the denominator tames the strong
+# numerator), one with a pole of D inside the image's field of view, and skew.
+RATIONAL = {
+    "wide": (k_matrix(800.0, 805.0, 641.0, 478.0), (0.45, -0.08, 1e-3, -6e-4, 0.01, 0.75, 0.02, -0.004)),
+    "mild": (k_matrix(1210.0, 1130.0, 651.3, 470.8), (-0.2, 0.05, -2e-3, 1.5e-3, 0.0, 0.1, -0.02, 0.003)),
+    "skew": (k_matrix(1000.0, 980.0, 631.0, 488.0, skew=3.5), (-0.25, 0.07, 1e-3, -5e-4, -0.01, 0.05, 0.01, 0.002)),
+}
+RATIONAL_STEPS = np.append(INTRINSIC_STEPS, [1e-6, 1e-6, 1e-6])
+
+
+def _slope_reference(r, dist):
+    """d(r R(r^2))/dr of the reference formula, by a central difference."""
+    h = 1e-7
+    return (_distort_reference(r + h, 0.0, dist)[0] - _distort_reference(r - h, 0.0, dist)[0]) / (2 * h)
+
+
+def _first_fold_rational(dist, r_max=10.0):
+    """First radius where r R(r^2) stops increasing or R's denominator vanishes."""
+    k4, k5, k6 = dist[5:]
+    grid = np.linspace(1e-6, r_max, 200001)
+    s = grid * grid
+    den = 1 + k4 * s + k5 * s**2 + k6 * s**3
+    bad = np.flatnonzero((_slope_reference(grid, dist) <= 0) | (den <= 0))
+    if bad.size == 0:
+        return np.inf
+    i = bad[0]
+    if den[i] <= 0:
+        return brentq(lambda r: 1 + k4 * r**2 + k5 * r**4 + k6 * r**6, grid[i - 1], grid[i], xtol=1e-15)
+    return brentq(lambda r: _slope_reference(r, dist), grid[i - 1], grid[i], xtol=1e-13)
+
+
+@pytest.mark.parametrize("name", ["wide", "mild"])
+def test_rational_project_matches_cv2_projectpoints(name):
+    K, dist = RATIONAL[name]
+    cam = Camera(K, dist, (W, H))
+    pts = random_points(np.random.default_rng(11), 20000, r_max=0.9)
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, np.array(dist))
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
+
+
+def test_rational_project_with_skew_matches_cv2_normalised_then_K():
+    cam = Camera(*RATIONAL["skew"], (W, H))
+    pts = random_points(np.random.default_rng(12), 20000)
+    assert np.max(np.abs(cam.project(pts).pixels - cv2_pixels(cam, pts))) <= 1e-9
+
+
+@pytest.mark.parametrize("name", list(RATIONAL))
+def test_rational_unproject_inverts_projection_over_whole_image(name):
+    cam = Camera(*RATIONAL[name], (W, H))
+    pix = full_grid(4.0)
+    back = cam.unproject(pix)
+    assert back.valid.all()
+    assert np.max(np.abs(np.linalg.norm(back.direction, axis=-1) - 1.0)) <= 4e-16
+    assert np.max(np.abs(cv2_pixels(cam, back.direction) - pix)) <= 1e-10
+
+
+@pytest.mark.parametrize("name", list(RATIONAL))
+def test_rational_jacobians_match_finite_differences(name):
+    cam = Camera(*RATIONAL[name], (W, H))
+    assert cam.intrinsic_names == camera_module.RATIONAL_INTRINSICS
+    pts = random_points(np.random.default_rng(13), 40, r_max=0.8)
+    res = cam.project(pts, jacobian=True)
+    assert res.d_intrinsics.shape == (40, 2, 13)
+    for i, p in enumerate(pts):
+        num = central_difference(lambda q: cam.project(q).pixels, p, np.full(3, 1e-6 * p[2]))
+        assert np.allclose(res.d_points[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p).pixels,
+                                 cam.intrinsics, RATIONAL_STEPS)
+        assert np.allclose(res.d_intrinsics[i], num, rtol=1e-6, atol=1e-7 * np.abs(num).max())
+    rng = np.random.default_rng(14)
+    pix = np.column_stack([rng.uniform(-0.5, W - 0.5, 30), rng.uniform(-0.5, H - 0.5, 30)])
+    back = cam.unproject(pix, jacobian=True)
+    assert back.valid.all() and back.d_intrinsics.shape == (30, 3, 13)
+    for i, p in enumerate(pix):
+        num = central_difference(lambda q: cam.unproject(q).direction, p, np.full(2, 1e-3))
+        assert np.allclose(back.d_pixels[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p).direction,
+                                 cam.intrinsics, RATIONAL_STEPS)
+        assert np.allclose(back.d_intrinsics[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("dist", [(-0.2, 0.0, 0.0, 0.0, 0.0, 0.6, 0.0, 0.0),
+                                  (0.1, 0.0, 0.0, 0.0, 0.0, -0.4, 0.0, 0.0)],
+                         ids=["fold-of-N/D", "pole-of-D"])
+def test_rational_fold_and_pole_bound_the_branch(dist):
+    # Radial-only rational lenses: r N/D folds (first) or D vanishes (second) inside
+    # the field of view. The branch is r < r_fold, bracketed here on the reference
+    # formula; pixels have a preimage on it iff their radius is below D(r_fold).
+    cam = Camera(k_matrix(500.0, 500.0, 639.5, 479.5), dist, (W, H))
+    r_fold = _first_fold_rational(dist)
+    assert r_fold < 1.9 and abs(cam.fold_radius - r_fold) <= 1e-9
+    pts = random_points(np.random.default_rng(15), 4000, r_max=2.0)
+    r = np.hypot(pts[:, 0], pts[:, 1]) / pts[:, 2]
+    clear = np.abs(r - r_fold) > 1e-6
+    assert np.array_equal(cam.in_domain(pts)[clear], (r < r_fold)[clear])
+    pix = full_grid(4.0)
+    back = cam.unproject(pix)
+    rd = np.hypot((pix[:, 0] - 639.5) / 500.0, (pix[:, 1] - 479.5) / 500.0)
+    d_max = _distort_reference(r_fold - 1e-9, 0.0, dist)[0] if dist[5] > 0 else np.inf
+    clear = np.abs(rd - d_max) > 1e-6
+    assert np.array_equal(back.valid[clear], (rd < d_max)[clear])
+    ru = np.hypot(back.direction[back.valid, 0], back.direction[back.valid, 1]) / back.direction[back.valid, 2]
+    assert np.all(ru < r_fold)
+    assert np.max(np.abs(cv2_pixels(cam, back.direction[back.valid]) - pix[back.valid])) <= 1e-10
+
+
+def test_rational_camera_properties():
+    K, dist = RATIONAL["skew"]
+    cam = Camera(K, dist, (W, H))
+    assert cam.dist.tolist() == list(dist) and cam.intrinsics.size == 13
+    assert cam.intrinsics.tolist() == [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], *dist]
+    assert Camera.from_intrinsics(cam.intrinsics, (W, H)) == cam
+    assert pickle.loads(pickle.dumps(cam)) == cam
+    assert cam.intrinsic_names[:10] == INTRINSICS
+    assert Camera(K, dist[:5], (W, H)).intrinsic_names == INTRINSICS
+    with pytest.raises(ValueError, match="^intrinsics:"):
+        Camera.from_intrinsics(np.zeros(12), (W, H))

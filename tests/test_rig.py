@@ -222,3 +222,23 @@ def test_far_points_never_give_a_wrong_visible_pixel(distorted_rig, rng):
     assert vis[-2:].all() and vis.sum() > 5
     np.testing.assert_array_equal(proj.valid, vis)
     assert np.abs(proj.pixels[vis] - ref.pixels[vis]).max() <= 1e-9
+
+
+@pytest.fixture(scope="module")
+def rational_rig(paper_mirror):
+    """The paper's rig through an 8-term (rational) lens, as OpenCV calibrates one."""
+    K = [[PAPER_F, 0.0, 639.5], [0.0, PAPER_F, 479.5], [0.0, 0.0, 1.0]]
+    dist = (-0.25, 0.07, 1e-3, -5e-4, -0.01, 0.05, 0.01, 0.002)
+    return sc.Rig(sc.Camera(K, dist, (1280, 960)), paper_mirror)
+
+
+def test_rational_rig_against_brute_force_and_finite_differences(rational_rig):
+    # Issue 11 item 3: every Jacobian of the rig, the 13 intrinsics included.
+    assert modelcheck.reference_check(rational_rig, n=40, seed=4)["max_px"] <= 1e-10
+    res = modelcheck.jacobian_check(rational_rig, n=20, seed=6)
+    for key, value in res.items():
+        if key != "n":
+            assert value <= 1e-7, key
+    proj = rational_rig.project(rational_rig.backproject([[900.0, 300.0]]).origin * 2.0, jacobian=True)
+    assert proj.d_intrinsics.shape == (1, 2, 13)
+    assert rational_rig.backproject([[900.0, 300.0]], jacobian=True).d_origin_d_intrinsics.shape == (1, 3, 13)
