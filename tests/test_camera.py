@@ -486,6 +486,23 @@ def test_bad_shapes_name_the_argument():
         Camera.from_intrinsics(np.zeros(9), (W, H))
 
 
+@pytest.mark.parametrize("call, word", [
+    (lambda: Camera([[1000, 0, 640], [0, "1000", 480], [0, 0, 1]], None, (W, H)), "^K: .*text"),
+    (lambda: Camera([[1000, 0, 640], [0, 1000, 480], [0, 0, True]], None, (W, H)), "^K: .*bool"),
+    (lambda: Camera(np.eye(3) * (1 + 0j), None, (W, H)), "^K: .*complex"),
+    (lambda: Camera(np.eye(3), (True, 0, 0, 0), (W, H)), "^dist: .*bool"),
+    (lambda: Camera(np.eye(3), (0.1, 0, 0, 0j), (W, H)), "^dist: .*complex"),
+    (lambda: Camera(np.eye(3), "0.1 0 0 0", (W, H)), "^dist: .*text"),
+    (lambda: Camera(np.eye(3), None, (W, H)).project([10**400, 0, 1]), "^points_cam: .*float64"),
+    (lambda: Camera(np.eye(3), None, (W, H)).unproject([1.0, -10**400]), "^pixels: .*float64"),
+])
+def test_inputs_are_not_coerced_and_name_the_argument(call, word):
+    # Issue 9 items 7 and 11: numpy turned True into 1 and "1000" into 1000.0, and an
+    # int beyond float64 raised OverflowError.
+    with pytest.raises(ValueError, match=word):
+        call()
+
+
 # ------------------------------------------------------------------- properties
 
 @st.composite

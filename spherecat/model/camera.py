@@ -210,7 +210,9 @@ class Camera:
     size : (int, int)
         ``(width, height)`` in pixels.
 
-    Instances are immutable; the arrays they return are read-only.
+    Instances are immutable; the arrays they return are read-only. An 8-term camera
+    with k4 = k5 = k6 = 0 images like the 5-term one but keeps its 13 intrinsics (so
+    that a fit can free k4..k6), and compares unequal to it.
     """
 
     __slots__ = ("_K", "_dist", "_size", "_intrinsics", "_coef", "_distorted", "_reach",

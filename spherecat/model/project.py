@@ -21,7 +21,8 @@ and ``t = tan(theta/2)`` turns it into the paper's quartic (its Eq. (6), in this
     -(R + q(2 - Z)) t^4 + (2qR - 4(1 - Z)) t^3 + 6R t^2 + (4(1 - Z) + 2qR) t + q(2 - Z) - R = 0.
 
 Every coefficient is a sum of the inputs with no cancellation, also for far points
-(``|X|`` up to 1e12 mm and beyond), and the singular value ``t -> inf`` (theta = pi) is
+(``|X|`` up to 1e12 mm and beyond; beyond :data:`FAR` ``|c|`` a point is a direction
+and is moved along its ray to that distance first, so that no square overflows), and the singular value ``t -> inf`` (theta = pi) is
 never a visible reflection, so the mirror axis (R -> 0, roots at t = -1 and t = 1) is a
 regular case. Ferrari's closed form factors the quartic into two quadratics; in this
 frame the visible reflection is the larger root of the second one (observed without
