@@ -433,6 +433,16 @@ def test_properties_and_intrinsics_order():
     assert Camera(K, np.array([dist]), np.array([W, H])).size == (W, H)
 
 
+def test_fold_far_out_is_found_without_overflow_warnings():
+    # A negligible k2 puts the fold at r2 ~ 1e290: bounding the branch's image there
+    # overflowed (a RuntimeWarning that the hypothesis round trip drew once).
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cam = Camera(np.eye(3), (1e-10, -1e-300, 0.0, 0.0, 0.0), (W, H))
+        back = cam.unproject([[3.0, 4.0], [-200.0, 100.0]])
+    assert 1e140 < cam.fold_radius < np.inf and back.valid.all()
+
+
 def test_camera_is_immutable():
     cam = Camera(*CAMERAS["barrel"], (W, H))
     with pytest.raises(AttributeError):

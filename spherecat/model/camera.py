@@ -168,12 +168,13 @@ def _reach(dist, fold_r2, at_pole):
     """
     if at_pole or fold_r2 == np.inf:
         return np.inf
-    k1, k2, p1, p2, k3 = dist[:5]
+    # Python floats: a fold far out (r2 ~ 1e300) overflows to inf, no bound, silently.
+    k1, k2, p1, p2, k3 = (float(v) for v in dist[:5])
     radial = 1.0 + fold_r2 * (k1 + fold_r2 * (k2 + fold_r2 * k3))
     if dist.size == 8:
-        k4, k5, k6 = dist[5:]
+        k4, k5, k6 = (float(v) for v in dist[5:])
         radial /= 1.0 + fold_r2 * (k4 + fold_r2 * (k5 + fold_r2 * k6))
-    return float(fold_r2 ** 0.5 * radial + 3.0 * (abs(p1) + abs(p2)) * fold_r2)
+    return fold_r2 ** 0.5 * radial + 3.0 * (abs(p1) + abs(p2)) * fold_r2
 
 
 def _checked_dist(dist):
