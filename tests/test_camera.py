@@ -441,6 +441,10 @@ def test_fold_far_out_is_found_without_overflow_warnings():
         cam = Camera(np.eye(3), (1e-10, -1e-300, 0.0, 0.0, 0.0), (W, H))
         back = cam.unproject([[3.0, 4.0], [-200.0, 100.0]])
     assert 1e140 < cam.fold_radius < np.inf and back.valid.all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # A subnormal k1: the fold at r2 = -1/(3 k1) is beyond float64, no fold at all.
+        assert Camera(np.eye(3), (-5e-324, 0.0, 0.0, 0.0, 0.0), (W, H)).fold_radius == np.inf
 
 
 def test_camera_is_immutable():

@@ -135,7 +135,8 @@ def _positive_roots(ascending):
     """
     roots = np.roots(ascending)
     w = roots[np.abs(roots.imag) <= 1e-6 * np.abs(roots)].real
-    return 1.0 / w[w > 0]
+    with np.errstate(over="ignore"):            # a subnormal w: a fold beyond reach, inf
+        return 1.0 / w[w > 0]
 
 
 def _radial_fold(dist):
