@@ -2,7 +2,8 @@
 distortion formula.
 
 References used here, none of which share code with spherecat.model.camera:
-- cv2.projectPoints (OpenCV's pinhole + 5-term distortion; it ignores K[0, 1]);
+- cv2.projectPoints (OpenCV's pinhole + 5-term or 8-term rational distortion; it
+  ignores K[0, 1]);
 - cv2.omnidir.projectPoints with xi = 0, which is the same pinhole model with skew
   (but only four distortion terms, no k3);
 - cv2.projectPoints with an identity K followed by the 3x3 matrix product with K, for
@@ -12,6 +13,7 @@ References used here, none of which share code with spherecat.model.camera:
 - central finite differences for the Jacobians.
 """
 
+import dataclasses
 import pickle
 import warnings
 
@@ -55,9 +57,9 @@ def cv2_pixels(cam, points):
 
 
 def _distort_reference(x, y, dist):
-    k1, k2, p1, p2, k3 = dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = (*dist, 0.0, 0.0, 0.0)[:8]
     r2 = x * x + y * y
-    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
     return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
             y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
 
@@ -111,7 +113,7 @@ def test_project_matches_cv2_projectpoints(name):
     pts = random_points(np.random.default_rng(1), 20000)
     ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K,
                                np.zeros(5) if dist is None else np.array(dist))
-    assert np.max(np.abs(cam.project(pts) - ref.reshape(-1, 2))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
 
 
 def test_project_with_skew_matches_cv2_omnidir_at_xi_zero():
@@ -123,13 +125,13 @@ def test_project_with_skew_matches_cv2_omnidir_at_xi_zero():
     pts = random_points(np.random.default_rng(2), 20000)
     ref, _ = cv2.omnidir.projectPoints(pts.reshape(1, -1, 3), np.zeros(3), np.zeros(3),
                                        K, 0.0, np.array([dist]))
-    assert np.max(np.abs(cam.project(pts) - ref.reshape(-1, 2))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
 
 
 def test_project_with_skew_and_k3_matches_cv2_normalised_then_K():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pts = random_points(np.random.default_rng(3), 20000)
-    assert np.max(np.abs(cam.project(pts) - cv2_pixels(cam, pts))) <= 1e-9
+    assert np.max(np.abs(cam.project(pts).pixels - cv2_pixels(cam, pts))) <= 1e-9
 
 
 def test_project_invalid_points_are_nan_without_warnings():
@@ -139,7 +141,8 @@ def test_project_invalid_points_are_nan_without_warnings():
                     [1, np.inf, 10], [1, 2, np.inf], [-np.inf, 2, 10], [0, 0, 0], good])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        pix, d_pts, d_int = cam.project(pts, jacobian=True)
+        res = cam.project(pts, jacobian=True)
+        pix, d_pts, d_int = res.pixels, res.d_points, res.d_intrinsics
     ref, _ = cv2.projectPoints(np.array([good]), np.zeros(3), np.zeros(3), cam.K, cam.dist)
     for i in (0, 9):
         assert np.max(np.abs(pix[i] - ref.ravel())) <= 1e-9
@@ -151,12 +154,13 @@ def test_project_invalid_points_are_nan_without_warnings():
 def test_project_broadcasts_and_accepts_lists():
     cam = Camera(*CAMERAS["pincushion"], (W, H))
     pts = random_points(np.random.default_rng(4), 60).reshape(3, 4, 5, 3)
-    pix, d_pts, d_int = cam.project(pts, jacobian=True)
+    res = cam.project(pts, jacobian=True)
+    pix, d_pts, d_int = res.pixels, res.d_points, res.d_intrinsics
     assert pix.shape == (3, 4, 5, 2) and d_pts.shape == (3, 4, 5, 2, 3)
     assert d_int.shape == (3, 4, 5, 2, 10) and pix.dtype == np.float64
     flat = cv2_pixels(cam, pts.reshape(-1, 3))
     assert np.max(np.abs(pix.reshape(-1, 2) - flat)) <= 1e-9
-    single = cam.project(pts[1, 2, 3].tolist())
+    single = cam.project(pts[1, 2, 3].tolist()).pixels
     assert single.shape == (2,) and np.max(np.abs(single - pix[1, 2, 3])) <= 1e-12
 
 
@@ -165,10 +169,32 @@ def test_projects_many_blocks_consistently():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pts = random_points(np.random.default_rng(5), 40000)
     pts[::997, 2] = -1.0
-    pix = cam.project(pts)
+    pix = cam.project(pts).pixels
     front = pts[:, 2] > 0
     assert np.all(np.isnan(pix[~front]))
     assert np.max(np.abs(pix[front] - cv2_pixels(cam, pts[front]))) <= 1e-9
+
+
+def test_results_are_frozen_dataclasses_like_the_rigs():
+    # Issue 10 item 7: project returned an array or a 3-tuple, unproject a 2- or
+    # 4-tuple, while Rig returns frozen dataclasses.
+    cam = Camera(*CAMERAS["barrel"], (W, H))
+    pts = np.array([[1.0, 2.0, 10.0], [1.0, 2.0, -10.0], [np.nan, 0.0, 1.0]])
+    plain, full = cam.project(pts), cam.project(pts, jacobian=True)
+    for res in (plain, full):
+        assert isinstance(res, camera_module.CameraProjection)
+        assert res.valid.tolist() == [True, False, False]
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            res.pixels = None
+    assert plain.d_points is None and plain.d_intrinsics is None
+    assert full.d_points.shape == (3, 2, 3) and full.d_intrinsics.shape == (3, 2, 10)
+    np.testing.assert_array_equal(plain.pixels, full.pixels)
+    back = cam.unproject(plain.pixels, jacobian=True)
+    assert isinstance(back, camera_module.Unprojection)
+    assert back.valid.tolist() == [True, False, False]
+    assert back.d_pixels.shape == (3, 3, 2) and back.d_intrinsics.shape == (3, 3, 10)
+    assert cam.unproject(plain.pixels).d_pixels is None
+    assert np.abs(back.direction[0] - pts[0] / np.linalg.norm(pts[0])).max() <= 1e-12
 
 
 # ----------------------------------------------------------------- unprojection
@@ -179,7 +205,8 @@ def test_unproject_inverts_projection_over_whole_image(name, step):
     # Every pixel for the brief's realistic lens; a 4 px grid for the others.
     cam = Camera(*CAMERAS[name], (W, H))
     pix = full_grid(step)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     assert np.max(np.abs(np.linalg.norm(dirs, axis=-1) - 1.0)) <= 4e-16
     assert np.all(dirs[:, 2] > 0)
@@ -191,7 +218,8 @@ def test_unproject_without_distortion_is_inverse_of_K():
     K, _ = CAMERAS["skew"]
     cam = Camera(K, None, (W, H))
     pix = full_grid(7.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     ray = np.linalg.solve(K, np.column_stack([pix, np.ones(len(pix))]).T).T
     ref = ray / np.linalg.norm(ray, axis=1, keepdims=True)
     assert valid.all() and np.max(np.abs(dirs - ref)) <= 1e-15
@@ -206,7 +234,8 @@ def test_unproject_flags_pixels_beyond_the_fold(dist):
     r_fold = _first_fold(dist)
     d_max = r_fold * (1 + dist[0] * r_fold**2 + dist[1] * r_fold**4)
     pix = full_grid(4.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     rd = np.hypot((pix[:, 0] - 639.5) / 500.0, (pix[:, 1] - 479.5) / 500.0)
     clear = np.abs(rd - d_max) > 1e-6
     assert np.array_equal(valid[clear], (rd < d_max)[clear])
@@ -224,7 +253,8 @@ def test_unproject_absurd_distortion_never_returns_wrong_numbers():
     dist = (-0.9, 0.3, 0.05, -0.04, 0.02)
     cam = Camera(k_matrix(450.0, 470.0, 639.5, 479.5, skew=2.0), dist, (W, H))
     pix = full_grid(4.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     assert np.all(np.isnan(dirs[~valid]))
     x, y = dirs[valid, 0] / dirs[valid, 2], dirs[valid, 1] / dirs[valid, 2]
@@ -239,7 +269,8 @@ def test_unproject_strong_tangential_fold_has_no_missed_preimage():
     dist = (0.0, 0.0, 0.3, 0.2, 0.0)
     cam = Camera(k_matrix(450.0, 470.0, 639.5, 479.5, skew=2.0), dist, (W, H))
     pix = full_grid(8.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     x, y = dirs[valid, 0] / dirs[valid, 2], dirs[valid, 1] / dirs[valid, 2]
     assert np.all(_fd_det(x, y, dist) > 0)
@@ -272,7 +303,8 @@ def test_unproject_flags_points_that_run_out_of_iterations(monkeypatch):
     monkeypatch.setattr(camera_module, "MAX_ITERATIONS", 2)
     cam = Camera(*CAMERAS["barrel"], (W, H))
     pix = full_grid(8.0)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert 0.05 < (~valid).mean() < 0.95
     assert np.all(np.isnan(dirs[~valid]))
     assert np.max(np.abs(cv2_pixels(cam, dirs[valid]) - pix[valid])) <= 1e-10
@@ -289,7 +321,8 @@ def test_in_domain_is_the_branch_that_unproject_inverts():
     inside = cam.in_domain(pts)
     clear = np.abs(r - r_fold) > 1e-9
     assert np.array_equal(inside[clear], (r < r_fold)[clear])
-    dirs, valid = cam.unproject(cam.project(pts[inside]))
+    back = cam.unproject(cam.project(pts[inside]).pixels)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     truth = pts[inside] / np.linalg.norm(pts[inside], axis=1, keepdims=True)
     assert np.max(np.abs(dirs - truth)) <= 1e-9
@@ -307,8 +340,10 @@ def test_unproject_nonfinite_pixels_are_invalid_without_warnings():
                     [1e300, 1e300], [100.0, 200.0]])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
-        dirs0, valid0 = Camera(cam.K, None, (W, H)).unproject(pix)
+        back = cam.unproject(pix, jacobian=True)
+        dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
+        back = Camera(cam.K, None, (W, H)).unproject(pix)
+        dirs0, valid0 = back.direction, back.valid
     assert valid.tolist() == [True, False, False, False, False, True]
     assert valid0.tolist() == [True, False, False, False, False, True]
     assert np.all(np.isnan(dirs[~valid])) and np.all(np.isnan(dirs0[~valid0]))
@@ -319,12 +354,14 @@ def test_unproject_nonfinite_pixels_are_invalid_without_warnings():
 def test_unproject_broadcasts():
     cam = Camera(*CAMERAS["skew"], (W, H))
     pix = full_grid(97.0)[:60].reshape(3, 4, 5, 2)
-    dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
+    back = cam.unproject(pix, jacobian=True)
+    dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
     assert dirs.shape == (3, 4, 5, 3) and valid.shape == (3, 4, 5)
     assert d_pix.shape == (3, 4, 5, 3, 2) and d_int.shape == (3, 4, 5, 3, 10)
-    flat, _ = cam.unproject(pix.reshape(-1, 2))
+    flat = cam.unproject(pix.reshape(-1, 2)).direction
     assert np.array_equal(dirs.reshape(-1, 3), flat)
-    one, ok = cam.unproject([10.0, 20.0])
+    back = cam.unproject([10.0, 20.0])
+    one, ok = back.direction, back.valid
     assert one.shape == (3,) and ok.shape == () and bool(ok)
 
 
@@ -338,12 +375,13 @@ INTRINSIC_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7
 def test_project_jacobians_match_finite_differences(name):
     cam = Camera(*CAMERAS[name], (W, H))
     pts = random_points(np.random.default_rng(6), 200, r_max=0.8)
-    _, d_pts, d_int = cam.project(pts, jacobian=True)
+    res = cam.project(pts, jacobian=True)
+    d_pts, d_int = res.d_points, res.d_intrinsics
     for i, p in enumerate(pts):
-        num = central_difference(cam.project, p, np.full(3, 1e-6 * p[2]))
+        num = central_difference(lambda q: cam.project(q).pixels, p, np.full(3, 1e-6 * p[2]))
         assert np.allclose(d_pts[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
     for i, p in enumerate(pts[:40]):
-        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p),
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p).pixels,
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-6, atol=1e-7 * np.abs(num).max())
 
@@ -354,12 +392,13 @@ def test_unproject_jacobians_match_finite_differences(name):
     rng = np.random.default_rng(7)
     pix = np.column_stack([rng.uniform(-0.5, W - 0.5, 60), rng.uniform(-0.5, H - 0.5, 60)])
     pix[:4] = [[-0.5, -0.5], [W - 0.5, -0.5], [-0.5, H - 0.5], [W - 0.5, H - 0.5]]
-    dirs, valid, d_pix, d_int = cam.unproject(pix, jacobian=True)
+    back = cam.unproject(pix, jacobian=True)
+    dirs, valid, d_pix, d_int = back.direction, back.valid, back.d_pixels, back.d_intrinsics
     assert valid.all()
     for i, p in enumerate(pix):
-        num = central_difference(lambda q: cam.unproject(q)[0], p, np.full(2, 1e-3))
+        num = central_difference(lambda q: cam.unproject(q).direction, p, np.full(2, 1e-3))
         assert np.allclose(d_pix[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p)[0],
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p).direction,
                        cam.intrinsics, INTRINSIC_STEPS)
         assert np.allclose(d_int[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
@@ -394,6 +433,20 @@ def test_properties_and_intrinsics_order():
     assert Camera(K, np.array([dist]), np.array([W, H])).size == (W, H)
 
 
+def test_fold_far_out_is_found_without_overflow_warnings():
+    # A negligible k2 puts the fold at r2 ~ 1e290: bounding the branch's image there
+    # overflowed (a RuntimeWarning that the hypothesis round trip drew once).
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cam = Camera(np.eye(3), (1e-10, -1e-300, 0.0, 0.0, 0.0), (W, H))
+        back = cam.unproject([[3.0, 4.0], [-200.0, 100.0]])
+    assert 1e140 < cam.fold_radius < np.inf and back.valid.all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # A subnormal k1: the fold at r2 = -1/(3 k1) is beyond float64, no fold at all.
+        assert Camera(np.eye(3), (-5e-324, 0.0, 0.0, 0.0, 0.0), (W, H)).fold_radius == np.inf
+
+
 def test_camera_is_immutable():
     cam = Camera(*CAMERAS["barrel"], (W, H))
     with pytest.raises(AttributeError):
@@ -417,8 +470,8 @@ def test_bad_K_is_rejected(K):
 
 
 @pytest.mark.parametrize("dist, what", [
-    ((0.1, 0.2, 0.3), "got 3"), ((0.0,) * 6, "got 6"), ((0.0,) * 8, "not supported"),
-    ((0.0,) * 12, "not supported"), ((0.0,) * 14, "not supported"),
+    ((0.1, 0.2, 0.3), "got 3"), ((0.0,) * 6, "got 6"), ((0.0,) * 7, "got 7"),
+    ((0.0,) * 12, "thin-prism.*not supported"), ((0.0,) * 14, "tilted.*not supported"),
     ((0.1, np.nan, 0, 0, 0), "finite"), (np.zeros((2, 5)), "vector"),
 ])
 def test_bad_dist_is_rejected(dist, what):
@@ -445,6 +498,23 @@ def test_bad_shapes_name_the_argument():
         cam.in_image(np.zeros(3))
     with pytest.raises(ValueError, match="intrinsics"):
         Camera.from_intrinsics(np.zeros(9), (W, H))
+
+
+@pytest.mark.parametrize("call, word", [
+    (lambda: Camera([[1000, 0, 640], [0, "1000", 480], [0, 0, 1]], None, (W, H)), "^K: .*text"),
+    (lambda: Camera([[1000, 0, 640], [0, 1000, 480], [0, 0, True]], None, (W, H)), "^K: .*bool"),
+    (lambda: Camera(np.eye(3) * (1 + 0j), None, (W, H)), "^K: .*complex"),
+    (lambda: Camera(np.eye(3), (True, 0, 0, 0), (W, H)), "^dist: .*bool"),
+    (lambda: Camera(np.eye(3), (0.1, 0, 0, 0j), (W, H)), "^dist: .*complex"),
+    (lambda: Camera(np.eye(3), "0.1 0 0 0", (W, H)), "^dist: .*text"),
+    (lambda: Camera(np.eye(3), None, (W, H)).project([10**400, 0, 1]), "^points_cam: .*float64"),
+    (lambda: Camera(np.eye(3), None, (W, H)).unproject([1.0, -10**400]), "^pixels: .*float64"),
+])
+def test_inputs_are_not_coerced_and_name_the_argument(call, word):
+    # Issue 9 items 7 and 11: numpy turned True into 1 and "1000" into 1000.0, and an
+    # int beyond float64 raised OverflowError.
+    with pytest.raises(ValueError, match=word):
+        call()
 
 
 # ------------------------------------------------------------------- properties
@@ -474,10 +544,132 @@ def test_property_round_trip_on_the_lens_branch(case):
     x, y = pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2]
     pts = pts[_fd_det(x, y, dist) > 0.05]
     assert cam.in_domain(pts).all()
-    pix = cam.project(pts)
+    pix = cam.project(pts).pixels
     assert np.max(np.abs(pix - cv2_pixels(cam, pts))) <= 1e-9 * max(1.0, np.abs(pix).max() / 1e4)
-    dirs, valid = cam.unproject(pix)
+    back = cam.unproject(pix)
+    dirs, valid = back.direction, back.valid
     assert valid.all()
     assert np.max(np.abs(cv2_pixels(cam, dirs) - pix)) <= 1e-10 * max(1.0, np.abs(pix).max() / 1e4)
     truth = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     assert np.max(np.abs(dirs - truth)) <= 1e-9
+
+
+# ------------------------------------------- the 8-term rational model (issue 11 item 3)
+
+# OpenCV's CALIB_RATIONAL_MODEL: a wide-angle lens (the denominator tames the strong
+# numerator), one with a pole of D inside the image's field of view, and skew.
+RATIONAL = {
+    "wide": (k_matrix(800.0, 805.0, 641.0, 478.0), (0.45, -0.08, 1e-3, -6e-4, 0.01, 0.75, 0.02, -0.004)),
+    "mild": (k_matrix(1210.0, 1130.0, 651.3, 470.8), (-0.2, 0.05, -2e-3, 1.5e-3, 0.0, 0.1, -0.02, 0.003)),
+    "skew": (k_matrix(1000.0, 980.0, 631.0, 488.0, skew=3.5), (-0.25, 0.07, 1e-3, -5e-4, -0.01, 0.05, 0.01, 0.002)),
+}
+RATIONAL_STEPS = np.append(INTRINSIC_STEPS, [1e-6, 1e-6, 1e-6])
+
+
+def _slope_reference(r, dist):
+    """d(r R(r^2))/dr of the reference formula, by a central difference."""
+    h = 1e-7
+    return (_distort_reference(r + h, 0.0, dist)[0] - _distort_reference(r - h, 0.0, dist)[0]) / (2 * h)
+
+
+def _first_fold_rational(dist, r_max=10.0):
+    """First radius where r R(r^2) stops increasing or R's denominator vanishes."""
+    k4, k5, k6 = dist[5:]
+    grid = np.linspace(1e-6, r_max, 200001)
+    s = grid * grid
+    den = 1 + k4 * s + k5 * s**2 + k6 * s**3
+    bad = np.flatnonzero((_slope_reference(grid, dist) <= 0) | (den <= 0))
+    if bad.size == 0:
+        return np.inf
+    i = bad[0]
+    if den[i] <= 0:
+        return brentq(lambda r: 1 + k4 * r**2 + k5 * r**4 + k6 * r**6, grid[i - 1], grid[i], xtol=1e-15)
+    return brentq(lambda r: _slope_reference(r, dist), grid[i - 1], grid[i], xtol=1e-13)
+
+
+@pytest.mark.parametrize("name", ["wide", "mild"])
+def test_rational_project_matches_cv2_projectpoints(name):
+    K, dist = RATIONAL[name]
+    cam = Camera(K, dist, (W, H))
+    pts = random_points(np.random.default_rng(11), 20000, r_max=0.9)
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, np.array(dist))
+    assert np.max(np.abs(cam.project(pts).pixels - ref.reshape(-1, 2))) <= 1e-9
+
+
+def test_rational_project_with_skew_matches_cv2_normalised_then_K():
+    cam = Camera(*RATIONAL["skew"], (W, H))
+    pts = random_points(np.random.default_rng(12), 20000)
+    assert np.max(np.abs(cam.project(pts).pixels - cv2_pixels(cam, pts))) <= 1e-9
+
+
+@pytest.mark.parametrize("name", list(RATIONAL))
+def test_rational_unproject_inverts_projection_over_whole_image(name):
+    cam = Camera(*RATIONAL[name], (W, H))
+    pix = full_grid(4.0)
+    back = cam.unproject(pix)
+    assert back.valid.all()
+    assert np.max(np.abs(np.linalg.norm(back.direction, axis=-1) - 1.0)) <= 4e-16
+    assert np.max(np.abs(cv2_pixels(cam, back.direction) - pix)) <= 1e-10
+
+
+@pytest.mark.parametrize("name", list(RATIONAL))
+def test_rational_jacobians_match_finite_differences(name):
+    cam = Camera(*RATIONAL[name], (W, H))
+    assert cam.intrinsic_names == camera_module.RATIONAL_INTRINSICS
+    pts = random_points(np.random.default_rng(13), 40, r_max=0.8)
+    res = cam.project(pts, jacobian=True)
+    assert res.d_intrinsics.shape == (40, 2, 13)
+    for i, p in enumerate(pts):
+        num = central_difference(lambda q: cam.project(q).pixels, p, np.full(3, 1e-6 * p[2]))
+        assert np.allclose(res.d_points[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).project(p).pixels,
+                                 cam.intrinsics, RATIONAL_STEPS)
+        assert np.allclose(res.d_intrinsics[i], num, rtol=1e-6, atol=1e-7 * np.abs(num).max())
+    rng = np.random.default_rng(14)
+    pix = np.column_stack([rng.uniform(-0.5, W - 0.5, 30), rng.uniform(-0.5, H - 0.5, 30)])
+    back = cam.unproject(pix, jacobian=True)
+    assert back.valid.all() and back.d_intrinsics.shape == (30, 3, 13)
+    for i, p in enumerate(pix):
+        num = central_difference(lambda q: cam.unproject(q).direction, p, np.full(2, 1e-3))
+        assert np.allclose(back.d_pixels[i], num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+        num = central_difference(lambda v: Camera.from_intrinsics(v, (W, H)).unproject(p).direction,
+                                 cam.intrinsics, RATIONAL_STEPS)
+        assert np.allclose(back.d_intrinsics[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("dist", [(-0.2, 0.0, 0.0, 0.0, 0.0, 0.6, 0.0, 0.0),
+                                  (0.1, 0.0, 0.0, 0.0, 0.0, -0.4, 0.0, 0.0)],
+                         ids=["fold-of-N/D", "pole-of-D"])
+def test_rational_fold_and_pole_bound_the_branch(dist):
+    # Radial-only rational lenses: r N/D folds (first) or D vanishes (second) inside
+    # the field of view. The branch is r < r_fold, bracketed here on the reference
+    # formula; pixels have a preimage on it iff their radius is below D(r_fold).
+    cam = Camera(k_matrix(500.0, 500.0, 639.5, 479.5), dist, (W, H))
+    r_fold = _first_fold_rational(dist)
+    assert r_fold < 1.9 and abs(cam.fold_radius - r_fold) <= 1e-9
+    pts = random_points(np.random.default_rng(15), 4000, r_max=2.0)
+    r = np.hypot(pts[:, 0], pts[:, 1]) / pts[:, 2]
+    clear = np.abs(r - r_fold) > 1e-6
+    assert np.array_equal(cam.in_domain(pts)[clear], (r < r_fold)[clear])
+    pix = full_grid(4.0)
+    back = cam.unproject(pix)
+    rd = np.hypot((pix[:, 0] - 639.5) / 500.0, (pix[:, 1] - 479.5) / 500.0)
+    d_max = _distort_reference(r_fold - 1e-9, 0.0, dist)[0] if dist[5] > 0 else np.inf
+    clear = np.abs(rd - d_max) > 1e-6
+    assert np.array_equal(back.valid[clear], (rd < d_max)[clear])
+    ru = np.hypot(back.direction[back.valid, 0], back.direction[back.valid, 1]) / back.direction[back.valid, 2]
+    assert np.all(ru < r_fold)
+    assert np.max(np.abs(cv2_pixels(cam, back.direction[back.valid]) - pix[back.valid])) <= 1e-10
+
+
+def test_rational_camera_properties():
+    K, dist = RATIONAL["skew"]
+    cam = Camera(K, dist, (W, H))
+    assert cam.dist.tolist() == list(dist) and cam.intrinsics.size == 13
+    assert cam.intrinsics.tolist() == [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], *dist]
+    assert Camera.from_intrinsics(cam.intrinsics, (W, H)) == cam
+    assert pickle.loads(pickle.dumps(cam)) == cam
+    assert cam.intrinsic_names[:10] == INTRINSICS
+    assert Camera(K, dist[:5], (W, H)).intrinsic_names == INTRINSICS
+    with pytest.raises(ValueError, match="^intrinsics:"):
+        Camera.from_intrinsics(np.zeros(12), (W, H))

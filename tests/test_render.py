@@ -95,8 +95,9 @@ def test_sensor_rays_match_camera_unproject(variant, scene):
     crop = (101, 57, 333, 222)
     inside = pixels[(pixels[:, 0] >= 101 - 0.5) & (pixels[:, 0] < 101 + 333 - 0.5)
                     & (pixels[:, 1] >= 57 - 0.5) & (pixels[:, 1] < 57 + 222 - 0.5)]
-    expected, valid = cam.unproject(inside)
-    assert valid.all()
+    back = cam.unproject(inside)
+    expected = back.direction
+    assert back.valid.all()
     mi_scene = mi.load_dict(render.scene_dict(scene, scene.poses[0], variant=variant, spp=1, crop=crop,
                                               integrator=False))
     origin, d, weight = _sensor_directions(mi_scene, inside, crop, cam.size)
@@ -117,7 +118,7 @@ def test_perspective_setup_of_the_scalar_fallback(variant):
     cam = pinhole.camera
     pixels = np.random.default_rng(1).uniform([-0.5, -0.5], [cam.width - 0.5, cam.height - 0.5], (500, 2))
     _, dirs, _ = _sensor_directions(mi_scene, pixels, None, cam.size)
-    expected, _ = cam.unproject(pixels)
+    expected = cam.unproject(pixels).direction
     assert _angle_px(dirs, expected, cam.K[0, 0]).max() < 2e-3
 
 
@@ -133,8 +134,9 @@ def test_geometry_reflected_rays_pass_through_corners(variant, scene):
         vt = truth.view_truth(scene.rig, scene.board, pose, index)
         assert vt.visible.all()
         mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
-        d, valid = scene.camera.unproject(vt.corners_px)
-        assert valid.all()
+        back = scene.camera.unproject(vt.corners_px)
+        d = back.direction
+        assert back.valid.all()
         n = len(d)
         origin = np.broadcast_to(-center, (n, 3))
         si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
@@ -166,7 +168,7 @@ def _mitsuba_sees(mi_scene, scene, vt):
     first meets the board within 1e-3 mm of the corner (NaN pixels: False)."""
     center, n = scene.mirror.center, len(vt.corners_px)
     finite = np.all(np.isfinite(vt.corners_px), axis=-1)
-    d, _ = scene.camera.unproject(np.where(finite[:, None], vt.corners_px, scene.camera.K[:2, 2]))
+    d = scene.camera.unproject(np.where(finite[:, None], vt.corners_px, scene.camera.K[:2, 2])).direction
     origin = np.broadcast_to(-center, (n, 3))
     si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
                                          mi.Vector3f(*d.T.astype(np.float32))))
@@ -362,7 +364,7 @@ def _first_hit_is_board(scene, pose, variant):
     cam = scene.camera
     mi_scene = mi.load_dict(render.scene_dict(scene, pose, variant=variant, spp=1, integrator=False))
     v, u = np.mgrid[0:cam.height, 0:cam.width]
-    d, _ = cam.unproject(np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64))
+    d = cam.unproject(np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64)).direction
     origin = np.broadcast_to(-scene.mirror.center, d.shape)
     si = mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
                                          mi.Vector3f(*d.T.astype(np.float32))))

@@ -105,7 +105,8 @@ def test_distortion_fold_is_never_a_valid_pixel():
     away = np.abs(radius - fold) > 1e-6
     np.testing.assert_array_equal(folded[seen & away], radius[seen & away] > fold)
     assert np.isnan(proj.pixels[folded]).all() and not proj.in_image[folded].any()
-    dirs, ok = cam.unproject(proj.pixels[proj.valid])
+    back = cam.unproject(proj.pixels[proj.valid])
+    dirs, ok = back.direction, back.valid
     unit = S[proj.valid] / np.linalg.norm(S[proj.valid], axis=-1, keepdims=True)
     assert ok.all() and np.abs(dirs - unit).max() <= 1e-12
 
@@ -205,3 +206,39 @@ def test_property_bp_of_fp_passes_through_the_point(rig, seed):
     miss = np.linalg.norm(off - along[:, None] * rays.direction, axis=-1)
     assert np.all(along > 0)
     assert np.all(miss <= 1e-9 * (np.linalg.norm(off, axis=-1) + k))
+
+
+def test_far_points_never_give_a_wrong_visible_pixel(distorted_rig, rng):
+    # Issue 9 item 7: beyond ~1.3e154 mm the mirror vertex's pixel came back VISIBLE.
+    # Far points against the mpmath brute force, through the distorted camera.
+    from spherecat.model.reference import project_reference
+    dirs = np.concatenate([rng.normal(size=(20, 3)), [[1.0, 1.0, 1.0], [0.5, -0.3, 1.0]]])
+    dirs /= np.abs(dirs).max(axis=1, keepdims=True)
+    pts = dirs * 10.0 ** rng.uniform(150, 308, (len(dirs), 1))
+    pts[-2:] = dirs[-2:] * 1e308
+    proj = distorted_rig.project(pts)
+    ref = project_reference(pts, distorted_rig.camera, distorted_rig.mirror)
+    vis = ref.status == sc.Status.VISIBLE
+    assert vis[-2:].all() and vis.sum() > 5
+    np.testing.assert_array_equal(proj.valid, vis)
+    assert np.abs(proj.pixels[vis] - ref.pixels[vis]).max() <= 1e-9
+
+
+@pytest.fixture(scope="module")
+def rational_rig(paper_mirror):
+    """The paper's rig through an 8-term (rational) lens, as OpenCV calibrates one."""
+    K = [[PAPER_F, 0.0, 639.5], [0.0, PAPER_F, 479.5], [0.0, 0.0, 1.0]]
+    dist = (-0.25, 0.07, 1e-3, -5e-4, -0.01, 0.05, 0.01, 0.002)
+    return sc.Rig(sc.Camera(K, dist, (1280, 960)), paper_mirror)
+
+
+def test_rational_rig_against_brute_force_and_finite_differences(rational_rig):
+    # Issue 11 item 3: every Jacobian of the rig, the 13 intrinsics included.
+    assert modelcheck.reference_check(rational_rig, n=40, seed=4)["max_px"] <= 1e-10
+    res = modelcheck.jacobian_check(rational_rig, n=20, seed=6)
+    for key, value in res.items():
+        if key != "n":
+            assert value <= 1e-7, key
+    proj = rational_rig.project(rational_rig.backproject([[900.0, 300.0]]).origin * 2.0, jacobian=True)
+    assert proj.d_intrinsics.shape == (1, 2, 13)
+    assert rational_rig.backproject([[900.0, 300.0]], jacobian=True).d_origin_d_intrinsics.shape == (1, 3, 13)

@@ -319,9 +319,10 @@ def direct_pixels(camera, board, pose, n: int = 4 * FOOTPRINT_SAMPLES) -> np.nda
     polygon = _clip_in_front(pose.transform(board.outline), DIRECT_NEAR_MM)
     s = np.linspace(0.0, 1.0, n, endpoint=False)[:, None, None]
     edges = (polygon + s * (np.roll(polygon, -1, axis=0) - polygon)).reshape(-1, 3)
-    pixels = camera.project(edges[camera.in_domain(edges)])
+    pixels = camera.project(edges[camera.in_domain(edges)]).pixels
     rim = _frame_edge(camera)
-    d, valid = camera.unproject(rim)
+    back = camera.unproject(rim)
+    d, valid = back.direction, back.valid
     normal, t = pose.R[:, 2], pose.tvec
     with np.errstate(divide="ignore", invalid="ignore"):
         hit = ((t @ normal) / (d @ normal))[:, None] * d
