@@ -9,6 +9,7 @@ import numpy as np
 import spherecat as sc
 from spherecat.calib import calibrate as cal
 from spherecat.model.camera import RATIONAL_INTRINSICS
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.scene.scenefile import load_scene
 
 SCENES_DIR = Path(__file__).resolve().parents[1] / "scenes"
@@ -19,7 +20,7 @@ def test_refines_rational_intrinsics_to_the_truth():
     K = scene.camera.K
     truth = sc.Camera(K, (-0.2, 0.05, 1e-3, -5e-4, 0.01, 0.1, -0.02, 0.003), scene.camera.size)
     rig = sc.Rig(truth, scene.mirror)
-    obs = cal.synthetic_observations(rig, scene.board, scene.poses)
+    obs = synthetic_observations(rig, scene.board, scene.poses)
     start = truth.intrinsics.copy()
     start[[0, 1, 10]] += [2.0, -1.5, 0.02]          # fx, fy, k4
     rig0 = sc.Rig(sc.Camera.from_intrinsics(start, truth.size), cal.perturbed_mirror(scene.mirror, 1))
