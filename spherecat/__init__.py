@@ -31,6 +31,7 @@ _API: dict[str, tuple[str, str]] = {
     "load_truth": ("spherecat.render.truth", "load_truth"),
     "detect": ("spherecat.calib.detect", "detect_dataset"),
     "calibrate": ("spherecat.calib.calibrate", "calibrate_dataset"),
+    "load_calibration": ("spherecat.calib.calibfile", "load_calibration"),
     "validate": ("spherecat.verify.validate", "validate_scene"),
 }
 

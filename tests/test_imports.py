@@ -8,7 +8,7 @@ loaded when its top-level module is there.
   ``SphericalMirror``, ``Rig`` used through the lazy top-level API, Jacobians
   included) loads neither Mitsuba, Dr.Jit, OpenCV, SciPy nor matplotlib;
 - writing JSON (``spherecat.io.atomic``) loads nothing outside the standard library;
-- loading truth.json, and calibrating and writing calib.json, load neither Mitsuba,
+- loading truth.json, calibrating, writing calib.json and loading it again load neither Mitsuba,
   Dr.Jit, OpenCV nor matplotlib.
 """
 
@@ -97,3 +97,22 @@ def test_calibrating_and_writing_calib_json_load_neither_mitsuba_nor_opencv(tmp_
     """, str(QUICK), str(tmp_path / "calib.json"))
     banned = {"mitsuba", "drjit", "cv2", "matplotlib"}
     assert not loaded & banned, f"calibrating and writing calib.json loaded {sorted(loaded & banned)}"
+
+
+def test_loading_a_calibration_loads_neither_mitsuba_nor_opencv(tmp_path):
+    loaded = loaded_after("""
+        import sys
+        import numpy as np
+        import spherecat as sc
+        from spherecat.calib import calibrate as cal
+        from spherecat.calib.calibfile import write_calibration
+        from spherecat.render.synthetic import synthetic_observations
+        from spherecat.scene.scenefile import load_scene
+        scene = load_scene(sys.argv[1])
+        obs = synthetic_observations(scene.rig, scene.board, scene.poses)
+        write_calibration(cal.calibrate(scene.rig, scene.board, obs), sys.argv[2])
+        c = sc.load_calibration(sys.argv[2])
+        assert np.allclose(c.rig.mirror.params, scene.mirror.params) and len(c.poses) == len(scene.poses)
+    """, str(QUICK), str(tmp_path / "calib.json"))
+    banned = {"mitsuba", "drjit", "cv2", "matplotlib"}
+    assert not loaded & banned, f"load_calibration loaded {sorted(loaded & banned)}"

@@ -94,7 +94,7 @@ from threadpoolctl import threadpool_limits
 
 import spherecat as sc
 from spherecat.cli import command, non_negative_int
-from spherecat.io import atomic
+from spherecat.calib.calibfile import CALIB_FILE, MirrorStd, write_calibration
 from spherecat.io.outputs import output_file
 from spherecat.model.camera import INTRINSICS
 from spherecat.calib.resection import INVALID_RESIDUAL_PX, check_corners, estimate_pose
@@ -136,15 +136,6 @@ HUBER_K = 1.345
 MIN_SIGMA_PX = 1e-3
 #: Rejection rounds (plain fit on the inliers, re-test every corner) before stopping.
 MAX_REJECTION_ROUNDS = 5
-CALIB_FILE = "calib.json"
-
-
-@dataclass(frozen=True)
-class MirrorStd:
-    """Standard deviations of the mirror parameters: center (3,) mm, radius mm."""
-
-    center: np.ndarray
-    radius: float
 
 
 @dataclass
@@ -173,7 +164,15 @@ class CalibrationResult:
     initial_mirror: the start. jacobian, tr_solver, jac_sparsity: how the fit was run.
     outliers: [(id, corner index, reprojection distance px at the optimum)] of the
     corners rejected by the outlier rule, left out of the final fit and the statistics.
-    noise_sigma_px: the robust (MAD) per-coordinate noise estimate the rule used.
+    noise_sigma_px: the robust (MAD) per-coordinate noise estimate the rule used;
+    outlier_threshold_px: ``OUTLIER_K * noise_sigma_px``, the distance beyond which a
+    corner is an outlier.
+    board: the Board; camera: the camera of the result (its refined intrinsics
+    included; the start's when no fit ran); camera_source: where its intrinsics came
+    from (:func:`calibrate_dataset` sets it; "" otherwise).
+    corners: [(id, (index (K,), detected (K, 2) px, residual (K, 2) px = detected -
+    re-projected with the calibrated rig and pose, NaN where not visible, outlier (K,)
+    bool))] per view used, over the corners of the last fit and the outliers.
     """
 
     mirror: object | None
@@ -216,6 +215,11 @@ class CalibrationResult:
     rig: object | None = None
     outliers: list = field(default_factory=list)
     noise_sigma_px: float = float("nan")
+    outlier_threshold_px: float = float("nan")
+    board: object | None = None
+    camera: object | None = None
+    camera_source: str = ""
+    corners: list = field(default_factory=list)
 
 
 def perturbed_mirror(mirror, seed, center_mm=PERTURB_CENTER_MM, radius_frac=PERTURB_RADIUS_FRAC):
@@ -435,14 +439,14 @@ def initial_poses(rig0, board, observations):
     return {view_id: estimate_pose(rig0, board, px, use) for view_id, px, use in views}
 
 
-def _empty_result(status, message, *, skipped, mirror0, t0, jacobian, tr_solver, n_views=0):
+def _empty_result(status, message, *, skipped, mirror0, camera, board, t0, jacobian, tr_solver, n_views=0):
     nan = float("nan")
     return CalibrationResult(
         mirror=None, std=MirrorStd(np.full(3, nan), nan), poses=[], covariance=np.zeros((0, 0)),
         correlation_radius_center_distance=nan, residuals_px=[], rms_px=nan, mean_px=nan, max_px=nan,
         min_px=nan, n_points=0, n_views=n_views, nfev=0, njev=0, cost=nan, time_s=time.perf_counter() - t0,
         status=status, success=False, message=message, skipped=skipped, initial_mirror=mirror0,
-        jacobian=jacobian, tr_solver=tr_solver,
+        jacobian=jacobian, tr_solver=tr_solver, board=board, camera=camera,
     )
 
 
@@ -511,7 +515,7 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
     views_all = check_observations(board, observations)
     skipped = list(skipped)
     n_given = len(views_all) + len(skipped)
-    common = dict(mirror0=mirror0, t0=t0, jacobian=jacobian, tr_solver=tr_solver)
+    common = dict(mirror0=mirror0, camera=rig0.camera, board=board, t0=t0, jacobian=jacobian, tr_solver=tr_solver)
 
     views = []
     for view_id, px, use in views_all:
@@ -753,6 +757,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         notes.append(f"{len(skipped)} of {n_given} views skipped")
 
     rig = problem.rig_at(x)
+    corners = _corner_residuals(rig, board, started, poses, common["outliers"])
     intr_std = np.full(len(INTRINSICS), np.nan)
     intr_std[list(intr_idx)] = std[4 + 6 * len(started):]
     return CalibrationResult(
@@ -769,7 +774,26 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         skipped=skipped, initial_mirror=common["mirror0"], jacobian=common["jacobian"],
         tr_solver=common["tr_solver"], jac_sparsity=common["jac_sparsity"], rig=rig,
         outliers=common["outliers"], noise_sigma_px=common["sigma"],
+        outlier_threshold_px=OUTLIER_K * common["sigma"], board=board,
+        camera=problem.rig0.camera if rig is None else rig.camera, corners=corners,
     )
+
+
+def _corner_residuals(rig, board, started, poses, outliers) -> list:
+    """``CalibrationResult.corners``: per view, the corners of the last fit and its
+    outliers, detected - re-projected through ``rig`` (None: NaN) and each view's pose."""
+    out = []
+    for (view_id, px, seen), (_, pose) in zip(started, poses):
+        rejected = np.zeros(board.n, dtype=bool)
+        rejected[[k for i, k, _ in outliers if i == view_id]] = True
+        index = np.flatnonzero(seen | rejected)
+        residual = np.full((index.size, 2), np.nan)
+        if rig is not None:
+            proj = rig.project(pose.transform(board.points[index]))
+            ok = np.asarray(proj.status) == sc.Status.VISIBLE
+            residual[ok] = px[index][ok] - proj.pixels[ok]
+        out.append((view_id, (index, px[index], residual, rejected[index])))
+    return out
 
 
 # ------------------------------------------------------------------------ data sets, I/O
@@ -795,9 +819,11 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
 
         s = load_scene(scene)
         camera, nominal, board = s.camera, s.mirror, s.board
+        camera_source = f"scene file {scene}: camera"
     else:
         truth = load_truth(directory)
         camera, nominal, board = truth.camera, truth.mirror, truth.board
+        camera_source = f"ground truth {directory / 'truth.json'}: camera"
     det = load_detections(directory)
     if (det.board.cols, det.board.rows, det.board.square) != (board.cols, board.rows, board.square):
         raise ValueError(f"{det.path}: board: {det.board.cols}x{det.board.rows} ({det.board.square} mm) does not match "
@@ -811,47 +837,11 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
         raise ValueError(f"init_center, init_radius: {exc}") from None
     skipped = [(v.id, f"board not found: {v.reason}") for v in det.views if not v.found]
     observations = [(v.id, v.corners_px, np.isfinite(v.corners_px).all(axis=-1)) for v in det.views if v.found]
-    return calibrate(sc.Rig(camera, mirror0), board, observations, refine_intrinsics=refine_intrinsics,
-                     skipped=skipped, **kwargs)
-
-
-def calibration_dict(result: CalibrationResult) -> dict:
-    """calib.json's content (schema of the issue plus extras); NaN becomes null when written."""
-    std_by_id = dict(result.pose_std)
-    res_by_id = dict(result.residuals_px)
-    doc = {
-        "mirror": None if result.mirror is None else {"center": result.mirror.center, "radius": result.mirror.radius},
-        "std": {"center": result.std.center, "radius": result.std.radius},
-        "views": [
-            {"id": view_id, "rvec": pose.rvec, "tvec": pose.tvec, "std_rvec": std_by_id[view_id][:3],
-             "std_tvec": std_by_id[view_id][3:], "rms_px": float(np.sqrt(np.nanmean(res_by_id[view_id] ** 2)))}
-            for view_id, pose in result.poses
-        ],
-        "rms_px": result.rms_px, "mean_px": result.mean_px, "max_px": result.max_px, "min_px": result.min_px,
-        "n_points": result.n_points, "n_views": result.n_views, "n_params": result.n_params,
-        "nfev": result.nfev, "njev": result.njev, "time_s": result.time_s, "solve_time_s": result.solve_time_s,
-        "status": result.status, "success": result.success, "message": result.message, "cost": result.cost,
-        "sigma_px": result.sigma_px,
-        "correlation_radius_center_distance": result.correlation_radius_center_distance,
-        "derived": {k: {"value": v, "std": s} for k, (v, s) in result.derived.items()},
-        "mirror_covariance": result.covariance[:4, :4] if result.covariance.size else None,
-        "n_invalid": result.n_invalid, "n_dropped": result.n_dropped,
-        "outliers": [[view_id, k, d] for view_id, k, d in result.outliers],
-        "noise_sigma_px": result.noise_sigma_px, "outlier_threshold_px": OUTLIER_K * result.noise_sigma_px,
-        "skipped": [{"id": i, "reason": r} for i, r in result.skipped],
-        "initial_mirror": None if result.initial_mirror is None else
-        {"center": result.initial_mirror.center, "radius": result.initial_mirror.radius},
-        "jacobian": result.jacobian, "tr_solver": result.tr_solver,
-    }
-    if result.refined_intrinsics:
-        doc["intrinsics"] = {"names": list(INTRINSICS), "values": result.intrinsics, "std": result.intrinsics_std,
-                             "refined": list(result.refined_intrinsics)}
-    return doc
-
-
-def write_calibration(result: CalibrationResult, path) -> Path:
-    """Write calib.json atomically (spherecat.io.atomic.write_json); returns the path."""
-    return atomic.write_json(Path(path), calibration_dict(result))
+    result = calibrate(sc.Rig(camera, mirror0), board, observations, refine_intrinsics=refine_intrinsics,
+                       skipped=skipped, **kwargs)
+    result.camera_source = camera_source + (" (refined here: " + ", ".join(result.refined_intrinsics) + ")"
+                                            if result.refined_intrinsics else "")
+    return result
 
 
 def add_arguments(parser) -> None:

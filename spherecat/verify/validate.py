@@ -43,7 +43,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from spherecat.calib.calibrate import CalibrationResult, calibrate, initial_poses, perturbed_mirror, write_calibration
+from spherecat.calib.calibfile import write_calibration
+from spherecat.calib.calibrate import CalibrationResult, calibrate, initial_poses, perturbed_mirror
 from spherecat.calib.detect import detect_dataset
 from spherecat.io.atomic import write_json
 from spherecat.render.render import render_scene
