@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("spherecat.render.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
     "detect": ("spherecat.calib.detect", "find the chessboard corners of every view: DIR/detections.json"),
     "calibrate": ("spherecat.calib.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
+    "report": ("spherecat.report.cli", "the report of a calibrated folder without truth: DIR/report.html"),
     "validate": ("spherecat.verify.cli", "run the whole chain on a scene, report, and check the thresholds"),
     "sweep": ("spherecat.verify.sweep", "run the chain over parameter values on a Dask cluster"),
 }

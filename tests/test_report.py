@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from spherecat.report import figures
-from spherecat.report.report import Figure, fmt, validation_report, write
+from spherecat.report.report import Figure, build_report, calibration_warnings, fmt, pm, write
 
 
 class _Refs(HTMLParser):
@@ -86,7 +86,7 @@ def written(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     figs = _figures(np.random.default_rng(0))
     doc = _doc()
-    paths = write(out, validation_report(doc, figs), doc)
+    paths = write(out, build_report(doc, figs), doc)
     return out, paths, figs, doc
 
 
@@ -173,3 +173,72 @@ def test_views_figure_draws_detected_yellow_and_reprojected_red():
 def test_fmt():
     assert fmt(None) == "-" and fmt(True) == "yes" and fmt(float("nan")) == "nan"
     assert fmt(0.0123456) == "0.01235" and fmt(3.5e-13) == "3.500e-13" and fmt(7) == "7"
+
+
+def test_estimates_carry_the_digits_their_std_warrants(written):
+    """The summary used to round the radius 50.004 +- 0.003 to "50" (4 significant
+    digits), so that the estimate looked equal to the truth."""
+    assert pm(49.99612, 0.00834) == "49.9961 ± 0.0083"
+    assert pm(284.29876, 0.0312) == "284.299 ± 0.031"
+    assert pm(1234.4, 56.7) == "1234 ± 57" and pm(-1.9012, 0.0999) == "-1.901 ± 0.100"
+    assert pm(0.5, None) == "0.5" and pm(3.0, float("nan")) == "3" and pm(300.0, 0.0) == "300"
+    md = (written[0] / "report.md").read_text()
+    assert "**50.0040 ± 0.0030 mm**" in md and "| radius (mm) | 50.0040 ± 0.0030 | 50 |" in md
+    assert "300.030 ± 0.020" in md
+
+
+def test_report_leads_with_the_verdict_and_pictures_and_ends_with_the_tables(written):
+    md = (written[0] / "report.md").read_text()
+    order = ["## Verdict", "**FAIL**", "## Mirror", "figures/views.png", "figures/residuals.png",
+             "figures/rig.png", "## Views", "## Central baseline", "## Appendix: metric tables",
+             "### Threshold checks", "### Model checks", "### Table 1", "### Timings"]
+    at = [md.index(s) for s in order]
+    assert at == sorted(at), list(zip(order, at))
+
+
+def test_a_report_without_truth_leaves_the_truth_sections_out(tmp_path):
+    doc = {key: value for key, value in _doc().items()
+           if key not in ("truth", "metrics", "checks", "regression", "model_checks", "table1", "benchmark",
+                          "timings_s", "scene", "passed")}
+    doc["data"] = {"name": "photos", "dir": "photos", "calibration": "photos/calib.json"}
+    doc["camera"] = {"width": 160, "height": 120, "K": [[200.123456, 0, 79.5], [0, 200.123456, 59.5], [0, 0, 1]],
+                     "dist": [0.0, 0.0, 0.0, 0.0, 0.0], "source": "camera.json", "refined": []}
+    figs = {k: v for k, v in _figures(np.random.default_rng(1)).items() if k != "throughput"}
+    md = build_report(doc, figs).to_markdown()
+    assert md.startswith("# spherecat calibration report: photos (converged)")
+    for absent in ("| truth |", "Against the truth", "Threshold checks", "Model checks", "Table 1", "Timings", "PASS", "FAIL"):
+        assert absent not in md, absent
+    assert "| parameter | estimate ± std |" in md and "| fx | 200.123456 |" in md  # given, not rounded
+    assert "from camera.json; held fixed" in md
+
+
+def test_warnings_name_outliers_skipped_views_and_a_degenerate_radius():
+    cal = {"status": "converged", "outliers": [["v1", 3, 0.4]], "skipped": [{"id": "v2", "reason": "blurred"}],
+           "correlation_radius_center_distance": 0.99995}
+    w = calibration_warnings(cal)
+    assert len(w) == 3 and "1 corner rejected" in w[0] and "v2 (blurred)" in w[1] and "0.99995" in w[2]
+    assert calibration_warnings({"status": "converged", "correlation_radius_center_distance": 0.99}) == []
+    assert "did not converge" in calibration_warnings({"status": "at_bound", "message": "bound of r"})[0]
+
+
+def test_full_view_figure_shows_the_whole_image_with_both_marks():
+    """Figure 6 in full: the whole image (its aspect kept, not a crop around the board),
+    detected corners yellow and re-projected ones red, in the palette PNG."""
+    img = np.full((300, 400), 128, np.uint8)
+    img[:, :200] = 40
+    pts = np.array([[30.0, 30.0], [370.0, 270.0], [200.0, 150.0]])
+    def rgb(png):
+        return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+    both = rgb(figures.view_full(img, pts, pts + 3, "v"))
+    none = rgb(figures.view_full(img, None, None, "v"))
+    yellow, red = (255, 212, 0), (232, 20, 28)
+    assert _near(both, yellow, 10) > 20 and _near(both, red, 10) > 20
+    assert _near(none, yellow, 10) == 0 and _near(none, red, 10) == 0
+    h, w = none.shape[:2]
+    image_h = h - round(0.5 * figures.DPI)  # the title strip above the image
+    assert abs(w / image_h - 400 / 300) < 0.02
+    # both halves of the image are in the figure (shown min..max): the left black, the right white
+    row = none[h - image_h // 2]
+    assert _near(row[None, 2:w // 2 - 2], (0, 0, 0), 3) == w // 2 - 4
+    assert _near(row[None, w // 2 + 2:-2], (255, 255, 255), 6) == w - w // 2 - 4

@@ -21,7 +21,9 @@ from scipy.spatial.transform import Rotation
 
 import spherecat as sc
 from spherecat.calib import calibrate as cal
+from spherecat.cli import main
 from spherecat.render.synthetic import synthetic_observations
+from spherecat.report.report import pm
 from spherecat.render.truth import Truth, view_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.verify import cli, hooks, validate
@@ -480,3 +482,94 @@ def test_a_scene_name_that_is_a_path_deletes_nothing(tmp_path, monkeypatch, caps
     assert cli.run(_args([str(scene), "--rerender", "--quiet"])) == 2
     assert "name" in capsys.readouterr().err
     assert (victim / "renders" / "keep.txt").read_text() == "precious"
+
+
+# --------------------------------------------------------------------------- spherecat report
+
+
+def _truth_free(quick_run, folder: Path) -> Path:
+    """A folder as a real rig gives it: the quick run's images, detections.json and
+    calib.json, and no truth.json."""
+    out, _, digest = quick_run
+    assert _digest(out / "quick") == digest, "a test overwrote the quick suite's outputs"
+    folder.mkdir()
+    for png in (out / "quick" / "renders").glob("view_*.png"):
+        shutil.copy(png, folder)
+    shutil.copy(out / "quick" / "renders" / "detections.json", folder)
+    shutil.copy(out / "quick" / "calib.json", folder)
+    return folder
+
+
+def test_report_of_a_folder_without_truth(quick_run, tmp_path, capsys):
+    data = _truth_free(quick_run, tmp_path / "photos")
+    before = {p.name: p.read_bytes() for p in data.iterdir()}
+    assert main(["report", str(data), "--out", str(tmp_path / "rep")]) == 0
+    assert {p.name: p.read_bytes() for p in data.iterdir()} == before  # inputs untouched
+    rep = tmp_path / "rep"
+    md, html = (rep / "report.md").read_text(), (rep / "report.html").read_text()
+    calib = json.loads((data / "calib.json").read_text())
+    doc = json.loads((rep / "report.json").read_text())
+    n_views = len(list(data.glob("view_*.png")))
+    # every view in full, and the three paper figures
+    assert len(list((rep / "figures").glob("full_*.png"))) == n_views
+    for name in ("views", "residuals", "rig"):
+        assert (rep / "figures" / f"{name}.png").is_file()
+    assert html.count("data:image/png;base64,") == n_views + 3 and ' src="http' not in html
+    # no truth section, the verdict first, the estimate with its digits
+    assert "Against the truth" not in md and "| truth |" not in md and "Threshold checks" not in md
+    assert md.index("## Verdict") < md.index("figures/views.png") < md.index("## Appendix")
+    radius, std = calib["mirror"]["radius"], calib["std"]["radius"]
+    assert f"**{pm(radius, std)} mm**" in md
+    # the per-view table agrees with calib.json's own per-view RMS (written by the fit)
+    for row, view in zip(doc["views"], calib["views"]):
+        assert row["id"] == view["id"] and row["reproj_rms_px"] == pytest.approx(view["rms_px"], abs=1e-12)
+    assert "Intrinsics used" in md and "Central baseline" in md
+    assert doc["central"]["central"]["status"] == "ok" and doc["central"]["sphere"]["reprojection"]["all"]["n"] > 0
+    assert "wrote" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda d: (d / "calib.json").unlink(), "calib.json: (file): cannot read"),
+    (lambda d: (d / "calib.json").write_text((d / "calib.json").read_text().replace('"radius": ', '"radius": "', 1)),
+     "calib.json: (file)"),
+    (lambda d: _edit_json(d / "calib.json", lambda c: c["board"].update(cols=c["board"]["cols"] + 1)),
+     "detections.json: board: "),
+    (lambda d: _edit_json(d / "calib.json", lambda c: c["mirror"].update(radius="50")),
+     "calib.json: mirror.radius: expected a number"),
+    (lambda d: (d / "view_000.png").write_bytes(b"not a png"), "views[view_000]: image: cannot read"),
+])
+def test_report_bad_input_exits_2_naming_the_file_and_field(quick_run, tmp_path, capsys, damage, words):
+    data = _truth_free(quick_run, tmp_path / "photos")
+    damage(data)
+    assert main(["report", str(data), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("spherecat report: ") and words in err, err
+    assert not (tmp_path / "rep").exists()
+
+
+def test_report_output_checked_before_the_work(quick_run, tmp_path, capsys):
+    data = _truth_free(quick_run, tmp_path / "photos")
+    (tmp_path / "afile").write_text("x")
+    assert main(["report", str(data), "--out", str(tmp_path / "afile")]) == 2
+    assert "afile: exists and is not a folder" in capsys.readouterr().err
+    assert main(["report", str(data), "--out", ""]) == 2
+
+
+def _edit_json(path: Path, edit) -> None:
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+
+
+def test_validate_writes_its_report_with_the_same_builder(quick_run):
+    """validate's report: the verdict and the pictures first, every view in full, the
+    intrinsics used, the long tables in the appendix."""
+    out, _, digest = quick_run
+    md = (out / "quick" / "report.md").read_text()
+    order = ["## Verdict", "## Mirror", "figures/views.png", "## Views", "## Intrinsics used",
+             "## Every view in full", "## Appendix: metric tables", "### Threshold checks"]
+    at = [md.index(s) for s in order]
+    assert at == sorted(at), list(zip(order, at))
+    assert "the scene's true camera (truth.json)" in md
+    views = json.loads((out / "quick" / "metrics.json").read_text())["views"]
+    assert len(list((out / "quick" / "figures").glob("full_*.png"))) == len(views)

@@ -732,7 +732,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
     at_bound = np.flatnonzero((x[:4] - lo_m < tol) | (hi_m - x[:4] < tol))
     rms = stats[0]
     if sol.status == 0:
-        status, message = "max_nfev", f"least_squares: {sol.message}"
+        status, message = "max_nfev", f"least_squares: {sol.message.rstrip('.')}"
     elif not np.isfinite(rms) or n_invalid > 0.5 * visible.size:
         status, message = "diverged", f"{n_invalid} of {visible.size} corners are not visible at the end"
     elif at_bound.size:
@@ -740,9 +740,9 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
     elif rms > max_rms_px:
         status, message = "diverged", f"RMS reprojection distance {rms:.3g} px > max_rms_px = {max_rms_px:g}"
     elif sol.status < 0:
-        status, message = "diverged", f"least_squares: {sol.message}"
+        status, message = "diverged", f"least_squares: {sol.message.rstrip('.')}"
     else:
-        status, message = "converged", f"least_squares: {sol.message}"
+        status, message = "converged", f"least_squares: {sol.message.rstrip('.')}"
     notes = [note] if note else []
     if n_invalid:
         notes.append(f"{n_invalid} corners not visible at the optimum (left out of the statistics)")

@@ -1,6 +1,7 @@
 """The validation report's figures, after the paper (Barone et al. 2018), as PNG bytes.
 
-- ``views``: each view with the detected (yellow) and re-projected (red) corners (Fig. 6);
+- ``views``: each view with the detected (yellow) and re-projected (red) corners (Fig. 6),
+  cropped to the board; ``view_full``: one view's whole image with them;
 - ``residuals``: the reprojection residual scatter and the x-error histogram with a
   normality test (Fig. 7);
 - ``rig``: camera, mirror, and the true and recovered board poses in 3D (Fig. 8);
@@ -21,6 +22,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure as MplFigure
+from PIL import Image
 
 DPI = 110
 DETECTED = "#ffd400"
@@ -60,17 +62,7 @@ def views(images, detected, reprojected, ids, margin_px: float = 12.0, columns: 
         else:
             x0, y0, x1, y1 = 0, 0, w - 1, h - 1
         ix0, iy0, ix1, iy1 = int(x0), int(y0), int(math.ceil(x1)) + 1, int(math.ceil(y1)) + 1
-        crop = np.asarray(img)[iy0:iy1, ix0:ix1]
-        if crop.ndim == 3:
-            crop = crop.mean(axis=2)
-        ax.imshow(crop, cmap="gray", interpolation="nearest",
-                  extent=(ix0 - 0.5, ix1 - 0.5, iy1 - 0.5, iy0 - 0.5))
-        if det is not None:
-            d = np.asarray(det, float).reshape(-1, 2)
-            ax.plot(d[:, 0], d[:, 1], "o", ms=4, mfc="none", mec=DETECTED, mew=1.0, label="detected")
-        if rep is not None:
-            r = np.asarray(rep, float).reshape(-1, 2)
-            ax.plot(r[:, 0], r[:, 1], "+", ms=5, color=REPROJECTED, mew=0.9, label="re-projected")
+        _draw_view(ax, np.asarray(img)[iy0:iy1, ix0:ix1], (ix0 - 0.5, ix1 - 0.5, iy1 - 0.5, iy0 - 0.5), det, rep)
         ax.set_title(name if det is not None else f"{name} (not found)", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
@@ -79,6 +71,58 @@ def views(images, detected, reprojected, ids, margin_px: float = 12.0, columns: 
         fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.subplots_adjust(left=0.01, right=0.99, top=0.95, bottom=0.6 / (2.4 * rows + 0.4), wspace=0.05, hspace=0.18)
     return png(fig)
+
+
+#: Width of a full-view figure, inches: 770 px at DPI, within the report page's 1100 px,
+#: so that the browser shows it unscaled (a 1280 x 960 view at 0.6 of its size).
+FULL_VIEW_WIDTH_IN = 7.0
+#: A full view is stored with a fixed palette: 126 greys, the two marker colours and
+#: white. Measured on the paper scene's noisy renders: 480 KB per view as RGBA PNG
+#: (an 11 MB report.html for 15 views), 85 KB with the palette, without visible banding.
+FULL_VIEW_GREYS = 126
+
+
+def view_full(image, detected, reprojected, title: str) -> bytes:
+    """Fig. 6 for one view, the whole image: detected corners (yellow circles) and
+    re-projected ones (red crosses), each (N, 2) px or None (NaN rows are skipped).
+    image: a 2-D (or H x W x C, shown as its channel mean) array, shown min..max."""
+    h, w = np.asarray(image).shape[:2]
+    fig = MplFigure(figsize=(FULL_VIEW_WIDTH_IN, FULL_VIEW_WIDTH_IN * h / w + 0.5))
+    ax = fig.add_axes((0.0, 0.0, 1.0, (FULL_VIEW_WIDTH_IN * h / w) / (FULL_VIEW_WIDTH_IN * h / w + 0.5)))
+    _draw_view(ax, image, (-0.5, w - 0.5, h - 0.5, -0.5), detected, reprojected, scale=1.4)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_axis_off()
+    if detected is not None or reprojected is not None:
+        fig.legend(loc="upper right", ncol=2, fontsize=9, frameon=False)
+    fig.text(0.01, 1.0 - 0.25 / (FULL_VIEW_WIDTH_IN * h / w + 0.5), title, fontsize=10, va="center")
+    return _palette_png(png(fig))
+
+
+def _draw_view(ax, image, extent, detected, reprojected, scale: float = 1.0) -> None:
+    """An image (2-D, or H x W x C shown as its channel mean; min..max grey) at
+    ``extent`` (left, right, bottom, top, px) with detected corners (yellow circles) and
+    re-projected ones (red crosses), each (N, 2) or None; markers ``scale`` x the crops'."""
+    img = np.asarray(image)
+    ax.imshow(img.mean(axis=2) if img.ndim == 3 else img, cmap="gray", interpolation="nearest", extent=extent)
+    if detected is not None:
+        d = np.asarray(detected, float).reshape(-1, 2)
+        ax.plot(d[:, 0], d[:, 1], "o", ms=4 * scale, mfc="none", mec=DETECTED, mew=1.0 * scale, label="detected")
+    if reprojected is not None:
+        r = np.asarray(reprojected, float).reshape(-1, 2)
+        ax.plot(r[:, 0], r[:, 1], "+", ms=5 * scale, color=REPROJECTED, mew=0.9 * scale, label="re-projected")
+
+
+def _palette_png(data: bytes) -> bytes:
+    """PNG bytes re-encoded with the fixed palette of :data:`FULL_VIEW_GREYS` (no dither)."""
+    greys = np.round(np.linspace(0, 255, FULL_VIEW_GREYS)).astype(int)
+    marks = [int(c[i:i + 2], 16) for c in (DETECTED, REPROJECTED) for i in (1, 3, 5)]
+    palette = Image.new("P", (1, 1))
+    palette.putpalette([int(g) for g in np.repeat(greys, 3)] + marks + [255, 255, 255])
+    image = Image.open(io.BytesIO(data)).convert("RGB").quantize(palette=palette, dither=Image.Dither.NONE)
+    buf = io.BytesIO()
+    image.save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
 
 
 def residuals(res, normality: dict) -> bytes:

@@ -154,6 +154,19 @@ def fmt(v) -> str:
     return str(v)
 
 
+def pm(value, std) -> str:
+    """An estimate with the digits its std warrants: the std to 2 significant digits and
+    the value to the same decimal place (``pm(49.99612, 0.00834)`` is "49.9961 ± 0.0083").
+    Without a positive finite std, the value as :func:`fmt` gives it."""
+    if value is None or std is None or not (isinstance(std, (int, float)) and math.isfinite(std) and std > 0):
+        return fmt(value if not isinstance(value, int) or isinstance(value, bool) else float(value))
+    step = math.floor(math.log10(std)) - 1
+    if step >= 0:
+        q = 10 ** step
+        return f"{round(value / q) * q:.0f} ± {round(std / q) * q:.0f}"
+    return f"{value:.{-step}f} ± {std:.{-step}f}"
+
+
 def _default_align(rows, n) -> str:
     def numeric(v):
         return isinstance(v, (int, float)) and not isinstance(v, bool) or v is None
@@ -208,20 +221,38 @@ TABLE1_COLUMNS = ("method", "status", "solve_time_s", "speedup", "nfev", "n_resi
 AGREEMENT_COLUMNS = ("method", "status", "nfev", "cost", "d_cost_rel", "radius", "d_mirror_sigma")
 
 
-def validation_report(doc: dict, figures: dict[str, Figure]) -> Report:
-    """Lay out a validation run (``doc``: the metrics.json document, see
-    docs/validation.md) with its figures (by name: views, residuals, rig, throughput,
-    central) as a :class:`Report`, one section function each."""
-    scene = doc.get("scene", {})
-    rep = Report(f"spherecat validation: {scene.get('name', '?')} ({'PASS' if doc.get('passed') else 'FAIL'})")
-    for section in (_intro_section, _summary_section, _checks_section, _regression_section, _model_section,
-                    _chain_section, _table1_section, _throughput_section, _baseline_section, _timings_section):
+def build_report(doc: dict, figures: dict[str, Figure]) -> Report:
+    """Lay out a run as a :class:`Report`, one section function each: the verdict and
+    the mirror first, then the pictures and the per-view table, the intrinsics, the
+    central baseline, every view in full, and the long metric tables in an appendix.
+
+    ``doc``: a validation run's metrics.json document (docs/validation.md) or the
+    truth-free record of ``spherecat report`` (:mod:`spherecat.report.cli`); sections
+    whose data the document lacks (truth, checks, model checks, Table 1, ...) are left
+    out. ``figures`` by name: views, residuals, rig, throughput, central, and one
+    ``full_<id>`` per view (the full image).
+    """
+    rep = Report(_title(doc))
+    for section in (_intro_section, _verdict_section, _mirror_section, _headline_section, _pictures_section,
+                    _views_section, _intrinsics_section, _baseline_section, _full_views_section, _appendix):
         section(rep, doc, figures)
     return rep
 
 
+def _title(doc: dict) -> str:
+    if "checks" in doc:
+        return f"spherecat validation: {doc.get('scene', {}).get('name', '?')} ({'PASS' if doc.get('passed') else 'FAIL'})"
+    return f"spherecat calibration report: {doc.get('data', {}).get('name', '?')} " \
+           f"({doc.get('calibration', {}).get('status', '?')})"
+
+
 def _intro_section(rep: Report, doc: dict, figures: dict) -> None:
-    scene = doc.get("scene", {})
+    if "scene" not in doc:
+        data = doc.get("data", {})
+        rep.paragraph(f"Data `{data.get('dir', '?')}`: calibration `{data.get('calibration', '?')}`, detections "
+                      f"`{data.get('detections', '?')}`; no ground truth, so nothing here is compared with one.")
+        return
+    scene = doc["scene"]
     total = doc.get("timings_s", {}).get("total")
     rep.paragraph(
         f"Scene `{scene.get('file', '?')}` (seed {scene.get('seed', '?')})"
@@ -232,34 +263,102 @@ def _intro_section(rep: Report, doc: dict, figures: dict) -> None:
     )
 
 
-def _mirror_rows(cal: dict, truth: dict) -> list[list]:
-    if not (cal.get("mirror") and truth.get("mirror")):
-        return []
-    rows = []
+#: |corr(r, |c|)| above which the verdict warns that the data hardly separate the radius
+#: from the centre's distance: 0.99 on the paper scene (a good fit), 0.9999 with boards
+#: 150-450 mm from the mirror, where such fits ended 1.3-2.5 mm off (calibrate's docstring).
+DEGENERATE_CORRELATION = 0.999
+
+
+def calibration_warnings(cal: dict) -> list[str]:
+    """What a reader must know about a calibration record (calib.json's or metrics.json's
+    ``calibration``): a failed fit, rejected corners, skipped views, a near-degenerate
+    radius."""
+    out = []
+    if cal.get("status") != "converged":
+        out.append(f"the fit did not converge: status `{cal.get('status', '?')}`: {cal.get('message', '')}")
+    n_out = len(cal.get("outliers") or [])
+    if n_out:
+        out.append(f"{n_out} corner{'s' if n_out > 1 else ''} rejected as outlier{'s' if n_out > 1 else ''} "
+                   "(listed in the appendix) and left out of the fit")
+    skipped = cal.get("skipped") or []
+    if skipped:
+        out.append(f"{len(skipped)} view{'s' if len(skipped) > 1 else ''} skipped: "
+                   + "; ".join(f"{_skip(s)[0]} ({_skip(s)[1]})" for s in skipped))
+    corr = cal.get("correlation_radius_center_distance")
+    if isinstance(corr, float) and math.isfinite(corr) and abs(corr) > DEGENERATE_CORRELATION:
+        out.append(f"corr(r, |c|) = {corr:.5f}: the data hardly separate the radius from the distance to the "
+                   "centre (boards far from the mirror); both are uncertain along that direction")
+    return out
+
+
+def _skip(s) -> tuple:
+    return (s["id"], s["reason"]) if isinstance(s, dict) else tuple(s)
+
+
+def _verdict_section(rep: Report, doc: dict, figures: dict) -> None:
+    cal = doc.get("calibration", {})
+    rep.heading("Verdict")
+    if "checks" in doc:
+        failed = [c["metric"] for c in doc["checks"] if c["status"] in ("FAIL", "MISSING")]
+        bad = [r for r in (doc.get("regression") or {}).get("rows", []) if r["status"] in ("worse", "missing")]
+        rep.paragraph(("**PASS**" if doc.get("passed") else "**FAIL**")
+                      + f": {len(doc['checks']) - len(failed)} of {len(doc['checks'])} threshold checks pass"
+                      + (f"; **failed: {', '.join(failed)}**" if failed else "")
+                      + (f"; {len(bad)} metrics worse than the baseline allows" if bad else "") + ".")
+    rep.paragraph(f"Calibration **{cal.get('status', '?')}** on {_i(cal.get('n_points'))} corners in "
+                  f"{_i(cal.get('n_views'))} views: {cal.get('message', '')}")
+    mirror, std = cal.get("mirror"), cal.get("std") or {}
+    if mirror:
+        c, sc_ = mirror["center"], std.get("center") or [None] * 3
+        rep.paragraph(f"Mirror radius **{pm(mirror['radius'], std.get('radius'))} mm**, centre "
+                      f"({', '.join(pm(v, s) for v, s in zip(c, sc_))}) mm; corr(r, |c|) = "
+                      f"{fmt(cal.get('correlation_radius_center_distance'))}.")
+    m = doc.get("metrics", {})
+    if "calib.radius.err_mm" in m:
+        rep.paragraph(f"Against the truth: radius error {fmt(m.get('calib.radius.err_mm'))} mm "
+                      f"({fmt(m.get('calib.radius.err_sigma'))} std), centre error {fmt(m.get('calib.center.err_mm'))}"
+                      f" mm (Mahalanobis distance of the 4 mirror parameters {fmt(m.get('calib.mirror.mahalanobis'))}).")
+    for warning in calibration_warnings(cal):
+        rep.paragraph(f"**Warning:** {warning}.")
+
+
+def _mirror_section(rep: Report, doc: dict, figures: dict) -> None:
+    cal, truth = doc.get("calibration", {}), doc.get("truth", {})
+    if not cal.get("mirror"):
+        return
     names = ("radius (mm)", "centre x (mm)", "centre y (mm)", "centre z (mm)")
-    tv = [truth["mirror"]["radius"], *truth["mirror"]["center"]]
     ev = [cal["mirror"]["radius"], *cal["mirror"]["center"]]
     sv = [cal.get("std", {}).get("radius"), *(cal.get("std", {}).get("center") or [None] * 3)]
-    for name, t, e, s in zip(names, tv, ev, sv):
-        err = None if e is None or t is None else e - t
-        rows.append([name, t, e, s, err, None if err is None or not s else abs(err) / s])
-    return rows
+    tv = [truth["mirror"]["radius"], *truth["mirror"]["center"]] if truth.get("mirror") else None
+    rows = []
+    for k, (name, e, s) in enumerate(zip(names, ev, sv)):
+        row = [name, pm(e, s)]
+        if tv is not None:
+            err = e - tv[k]
+            row += [tv[k], err, abs(err) / s if s else None]
+        rows.append(row)
+    for key, label, scale in (("center_distance", "centre distance |c| (mm)", 1.0),
+                              ("vertex_distance", "vertex distance |c| - r (mm)", 1.0),
+                              ("angular_radius", "angular radius asin(r/|c|) (deg)", 180.0 / math.pi)):
+        d = (cal.get("derived") or {}).get(key)
+        if d and d.get("value") is not None:
+            rows.append([label, pm(d["value"] * scale, None if d.get("std") is None else d["std"] * scale)]
+                        + [None] * (3 if tv is not None else 0))
+    rep.heading("Mirror")
+    header = ["parameter", "estimate ± std"] + (["truth", "error", "|error| / std"] if tv is not None else [])
+    rep.table(header, rows, align="lr" + "rrr" * (tv is not None))
 
 
-def _summary_section(rep: Report, doc: dict, figures: dict) -> None:
+def _headline_section(rep: Report, doc: dict, figures: dict) -> None:
     m = doc.get("metrics", {})
-    rep.heading("Summary")
-    rep.table(["mirror parameter", "truth", "estimate", "std", "error", "|error| / std"],
-              _mirror_rows(doc.get("calibration", {}), doc.get("truth", {})))
+    if "detect.views_found" not in m:
+        return
     rep.table(["headline", "value"], [
         ["views found", f"{_i(m.get('detect.views_found'))} / {_i(m.get('detect.views_total'))}"],
         ["detected vs true corners, mean / max (px)",
          f"{fmt(m.get('detect.corner_err.mean_px'))} / {fmt(m.get('detect.corner_err.max_px'))}"],
         ["reprojection, mean / RMS / max (px)",
          " / ".join(fmt(m.get(f"calib.reproj.{k}_px")) for k in ("mean", "rms", "max"))],
-        ["radius error (mm, sigma)", f"{fmt(m.get('calib.radius.err_mm'))}, {fmt(m.get('calib.radius.err_sigma'))}"],
-        ["centre error (mm, Mahalanobis of the 4 mirror parameters)",
-         f"{fmt(m.get('calib.center.err_mm'))}, {fmt(m.get('calib.mirror.mahalanobis'))}"],
         ["pose error, max rotation (deg) / translation (mm)",
          f"{fmt(m.get('pose.rot_err.max_deg'))} / {fmt(m.get('pose.trans_err.max_mm'))}"],
         ["FP round trip, mean / max (px)",
@@ -267,10 +366,84 @@ def _summary_section(rep: Report, doc: dict, figures: dict) -> None:
     ], align="lr")
 
 
+def _pictures_section(rep: Report, doc: dict, figures: dict) -> None:
+    for name in ("views", "residuals"):
+        if name in figures:
+            rep.figure(figures[name])
+    _normality(rep, doc.get("residuals", {}))
+    if "rig" in figures:
+        rep.figure(figures["rig"])
+
+
+def _normality(rep: Report, res: dict) -> None:
+    if res.get("normality"):
+        nt = res["normality"]
+        rep.paragraph(f"Normality of the x errors ({nt.get('test')}, n = {_i(nt.get('n'))}): statistic "
+                      f"{fmt(nt.get('statistic'))}, p = {fmt(nt.get('p'))}. x errors: mean "
+                      f"{fmt(res.get('x_mean_px'))} px, sd {fmt(res.get('x_std_px'))} px; y errors: mean "
+                      f"{fmt(res.get('y_mean_px'))} px, sd {fmt(res.get('y_std_px'))} px.")
+
+
+#: The per-view table's columns (key, header); a column is shown when a view has it.
+VIEW_COLUMNS = (("id", "view"), ("found", "found"), ("reason", "reason"), ("n_corners", "corners"),
+                ("n_outliers", "outliers"), ("reproj_mean_px", "reproj mean (px)"),
+                ("reproj_rms_px", "reproj RMS (px)"), ("reproj_max_px", "reproj max (px)"),
+                ("corner_err_mean_px", "corner err mean (px)"), ("corner_err_max_px", "corner err max (px)"),
+                ("rot_err_deg", "rotation err (deg)"), ("trans_err_mm", "translation err (mm)"),
+                ("trans_err_sigma", "translation err (max sigma)"))
+
+
+def _views_section(rep: Report, doc: dict, figures: dict) -> None:
+    views = doc.get("views", [])
+    if not views:
+        return
+    columns = [(k, h) for k, h in VIEW_COLUMNS if any(v.get(k) not in (None, "") for v in views)]
+    rep.heading("Views")
+    rep.table([h for _, h in columns], [[v.get(k) if k != "reason" else v.get(k) or "" for k, _ in columns]
+                                        for v in views],
+              align="".join("l" if k in ("id", "found", "reason") else "r" for k, _ in columns))
+
+
+def _intrinsics_section(rep: Report, doc: dict, figures: dict) -> None:
+    cam = doc.get("camera")
+    if not cam:
+        return
+    K = cam["K"]
+    std = cam.get("std") or {}
+    values = [("fx", K[0][0]), ("fy", K[1][1]), ("cx", K[0][2]), ("cy", K[1][2]), ("skew", K[0][1])]
+    values += list(zip(("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), cam["dist"]))
+    # a value without a std is shown as given (10 significant digits), not rounded
+    rows = [[name, pm(v, std[name]) if std.get(name) else f"{v:.10g}"] for name, v in values]
+    rep.heading("Intrinsics used")
+    refined = cam.get("refined") or []
+    rep.paragraph(f"{_i(cam.get('width'))} x {_i(cam.get('height'))} px, from {cam.get('source') or '?'}"
+                  + (f"; refined by the calibration: {', '.join(refined)}." if refined else
+                     "; held fixed in the calibration."))
+    rep.table(["intrinsic", "value"], rows, align="lr")
+
+
+def _full_views_section(rep: Report, doc: dict, figures: dict) -> None:
+    full = [f for name, f in figures.items() if name.startswith("full_")]
+    if not full:
+        return
+    rep.heading("Every view in full (Figure 6)")
+    for fig in full:
+        rep.figure(fig)
+
+
+def _appendix(rep: Report, doc: dict, figures: dict) -> None:
+    rep.heading("Appendix: metric tables")
+    for section in (_checks_section, _regression_section, _outliers_section, _model_section, _chain_section,
+                    _table1_section, _throughput_section, _timings_section):
+        section(rep, doc, figures)
+
+
 def _checks_section(rep: Report, doc: dict, figures: dict) -> None:
-    checks = doc.get("checks", [])
+    checks = doc.get("checks")
+    if checks is None:
+        return
     failed = [c for c in checks if c["status"] in ("FAIL", "MISSING")]
-    rep.heading("Threshold checks")
+    rep.heading("Threshold checks", 3)
     rep.paragraph(f"{len(checks) - len(failed)} of {len(checks)} checks pass"
                   + (f"; **failed: {', '.join(c['metric'] for c in failed)}**." if failed else "."))
     rep.table(["metric", "value", "limit", "status"],
@@ -282,7 +455,7 @@ def _regression_section(rep: Report, doc: dict, figures: dict) -> None:
     if not reg:
         return
     bad = [r for r in reg["rows"] if r["status"] in ("worse", "missing")]
-    rep.heading("Regression against the baseline")
+    rep.heading("Regression against the baseline", 3)
     rep.paragraph(f"Baseline `{reg['baseline']}`: " + (f"**{len(bad)} metrics worse than allowed.**" if bad
                                                        else "no metric worse than its tolerance."))
     rep.table(["metric", "baseline", "this run", "worse by", "allowed", "status"],
@@ -290,9 +463,22 @@ def _regression_section(rep: Report, doc: dict, figures: dict) -> None:
               align="lrrrrl")
 
 
+def _outliers_section(rep: Report, doc: dict, figures: dict) -> None:
+    outliers = doc.get("calibration", {}).get("outliers")
+    if not outliers:
+        return
+    rep.heading("Rejected corners", 3)
+    threshold = doc["calibration"].get("outlier_threshold_px")
+    rep.paragraph("Corners whose reprojection distance exceeded the outlier threshold"
+                  + (f" ({fmt(threshold)} px)" if threshold is not None else "") + ", left out of the final fit.")
+    rep.table(["view", "corner", "distance (px)"], [list(o) for o in outliers], align="lrr")
+
+
 def _model_section(rep: Report, doc: dict, figures: dict) -> None:
-    mc = doc.get("model_checks", {})
-    rep.heading("1. Model checks")
+    mc = doc.get("model_checks")
+    if mc is None:
+        return
+    rep.heading("Model checks", 3)
     rep.paragraph(
         "Back-projection of every pixel centre, a point "
         f"{fmt(mc.get('round_trip', {}).get('distance_mm'))} mm along each reflected ray, and its forward "
@@ -307,33 +493,19 @@ def _model_section(rep: Report, doc: dict, figures: dict) -> None:
 
 def _chain_section(rep: Report, doc: dict, figures: dict) -> None:
     cal = doc.get("calibration", {})
-    rep.heading("2. Detection, calibration and poses")
-    rep.paragraph(f"Calibration status `{cal.get('status', '?')}`: {cal.get('message', '')} "
-                  f"{_i(cal.get('n_points'))} corners in {_i(cal.get('n_views'))} views, {_i(cal.get('nfev'))} "
-                  f"evaluations, {fmt(cal.get('time_s'))} s; corr(radius, |centre|) = "
+    rep.heading("The calibration's numbers", 3)
+    rep.paragraph(f"Status `{cal.get('status', '?')}`: {str(cal.get('message', '')).rstrip('.')}. "
+                  f"{_i(cal.get('n_points'))} corners "
+                  f"in {_i(cal.get('n_views'))} views, {_i(cal.get('nfev'))} evaluations, {fmt(cal.get('time_s'))} s; "
+                  f"noise sigma the fit implies {fmt(cal.get('sigma_px'))} px; corr(radius, |centre|) = "
                   f"{fmt(cal.get('correlation_radius_center_distance'))}.")
-    rep.table(["view", "found", "reason", "corners", "corner err mean (px)", "corner err max (px)",
-               "reproj mean (px)", "rotation err (deg)", "translation err (mm)", "translation err (max sigma)"],
-              [[v["id"], v["found"], v.get("reason") or "", v.get("n_corners"), v.get("corner_err_mean_px"),
-                v.get("corner_err_max_px"), v.get("reproj_mean_px"), v.get("rot_err_deg"), v.get("trans_err_mm"),
-                v.get("trans_err_sigma")] for v in doc.get("views", [])], align="lllrrrrrrr")
-    for name in ("views", "residuals", "rig"):
-        if name in figures:
-            rep.figure(figures[name])
-    res = doc.get("residuals", {})
-    if res.get("normality"):
-        nt = res["normality"]
-        rep.paragraph(f"Normality of the x errors ({nt.get('test')}, n = {_i(nt.get('n'))}): statistic "
-                      f"{fmt(nt.get('statistic'))}, p = {fmt(nt.get('p'))}. x errors: mean "
-                      f"{fmt(res.get('x_mean_px'))} px, sd {fmt(res.get('x_std_px'))} px; y errors: mean "
-                      f"{fmt(res.get('y_mean_px'))} px, sd {fmt(res.get('y_std_px'))} px.")
 
 
 def _table1_section(rep: Report, doc: dict, figures: dict) -> None:
     t1 = doc.get("table1")
     if not t1:
         return
-    rep.heading("3. Table 1: analytic Jacobian against finite differences")
+    rep.heading("Table 1: analytic Jacobian against finite differences", 3)
     rep.paragraph("This run's detections, calibrated from one start with the analytic Jacobian and with dense "
                   "2-point finite differences: both must reach the same optimum (d_cost_rel: relative difference "
                   "of the final cost; d_mirror_sigma: largest difference of a mirror parameter in the analytic "
@@ -352,7 +524,7 @@ def _throughput_section(rep: Report, doc: dict, figures: dict) -> None:
     bench = doc.get("benchmark") or {}
     if "throughput" not in figures and not bench:
         return
-    rep.heading("4. Projection throughput (Figure 4)")
+    rep.heading("Projection throughput (Figure 4)", 3)
     if bench.get("source"):
         rep.paragraph(f"Source: {bench['source']}.")
     if bench.get("n"):
@@ -366,14 +538,16 @@ def _throughput_section(rep: Report, doc: dict, figures: dict) -> None:
 def _baseline_section(rep: Report, doc: dict, figures: dict) -> None:
     if not doc.get("central"):
         return
-    rep.heading("5. Central baseline: Mei unified model against the sphere model")
+    rep.heading("Central baseline: Mei unified model against the sphere model")
     _central_section(rep, doc["central"])
     if "central" in figures:
         rep.figure(figures["central"])
 
 
 def _timings_section(rep: Report, doc: dict, figures: dict) -> None:
-    rep.heading("Timings")
+    if not doc.get("timings_s"):
+        return
+    rep.heading("Timings", 3)
     rep.table(["step", "seconds"], [[k, v] for k, v in doc.get("timings_s", {}).items()], align="lr")
     render = doc.get("render")
     if render:
@@ -398,8 +572,10 @@ def _central_section(rep: Report, central: dict) -> None:
         f"{_i(c.get('views_used'))} of {_i(c.get('views_total'))} views; {c.get('message', '')} "
         f"Sphere model ahead: **{'yes' if central.get('sphere_ahead') else 'no'}** (central RMS / sphere RMS = "
         f"{fmt(central.get('rms_ratio'))}). Regions: the radial fraction of the mirror image below "
-        f"{fmt(central.get('rim_fraction'))} is the centre, the rest the rim; held-out points: in-plane square "
-        f"centres and edge mid-points, and the corners lifted {fmt(central.get('off_plane_mm'))} mm off the board."
+        f"{fmt(central.get('rim_fraction'))} is the centre, the rest the rim; "
+        + (f"held-out points: in-plane square centres and edge mid-points, and the corners lifted "
+           f"{fmt(central.get('off_plane_mm'))} mm off the board." if central["sphere"].get("heldout") else
+           "no held-out points (they need the true poses): the corners' reprojection only.")
     )
     sets = [("reprojection", lambda m: m.get("reprojection", {}))]
     for name in central["sphere"].get("heldout", {}):

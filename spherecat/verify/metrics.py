@@ -9,7 +9,8 @@ the flat ``metrics`` table of metrics.json (names and units in docs/validation.m
 - :func:`pose_metrics`: recovered against true board poses (degrees, mm, sigma units);
 - :func:`residual_metrics`: detected minus re-projected corners through the projector
   under test (px), and the normality of their x components;
-- :func:`baseline_metrics`: the central (Mei unified) baseline on the same detections.
+- :func:`baseline_metrics`: the central (Mei unified) baseline on the same detections;
+  :func:`baseline_without_truth` for data without truth (``spherecat report``).
 
 :func:`compare_with_truth` runs the first four and joins them into a
 :class:`TruthComparison` (with one row per view for the report).
@@ -29,6 +30,7 @@ import numpy as np
 from scipy import stats
 
 from spherecat.baseline import evaluate as baseline
+from spherecat.baseline.fit import calibrate_central
 from spherecat.model.poses import rotation_error
 
 NAN = float("nan")
@@ -162,6 +164,9 @@ def calibration_metrics(truth, calib) -> CalibrationMetrics:
         "status": calib.status, "success": calib.success, "message": calib.message, "nfev": calib.nfev,
         "n_points": calib.n_points, "n_views": calib.n_views, "time_s": calib.time_s, "sigma_px": calib.sigma_px,
         "correlation_radius_center_distance": calib.correlation_radius_center_distance, "skipped": calib.skipped,
+        "outliers": [list(o) for o in getattr(calib.result, "outliers", [])],
+        "outlier_threshold_px": getattr(calib.result, "outlier_threshold_px", None),
+        "derived": {k: {"value": v, "std": s} for k, (v, s) in getattr(calib.result, "derived", {}).items()},
     }
     return CalibrationMetrics(calib, error, maha, summary)
 
@@ -335,3 +340,28 @@ def baseline_metrics(data_dir: Path, calib) -> BaselineMetrics:
     except ValueError as exc:
         return BaselineMetrics({"message": f"not run: {exc}"})
     return BaselineMetrics(comparison.metrics, comparison)
+
+
+def baseline_without_truth(board, observed: dict, calib) -> BaselineMetrics:
+    """The central baseline on data without truth: the Mei model fitted on the detected
+    corners beside the sphere model's reprojection, by region of the calibrated mirror's
+    image; no held-out points (their true pixels need the true poses).
+
+    board: the Board; observed: {view id: (N, 2) detected px, NaN where not found};
+    calib: a :class:`spherecat.calib.calibfile.Calibration`. A failed central fit is
+    reported, not raised."""
+    ids = [i for i in observed if i in calib.poses]
+    obs = np.stack([observed[i] for i in ids]) if ids else np.zeros((0, board.n, 2))
+    try:
+        central = calibrate_central(board, obs, calib.rig.camera.size)
+    except ValueError as exc:
+        return BaselineMetrics({"message": f"not run: {exc}"})
+    keep = np.flatnonzero(central.used)
+    if keep.size == 0:
+        return BaselineMetrics({"message": f"not run: the central fit kept no view ({central.status})"})
+    res_s = np.stack([obs[k] - calib.rig.project(calib.poses[ids[k]].transform(board.points)).pixels for k in keep])
+    res_c = central.residuals_px[keep]
+    scored = (np.isfinite(res_s).all(axis=-1) & np.isfinite(res_c).all(axis=-1))[..., None]
+    radial = baseline.radial_fraction(calib.rig, obs[keep])
+    return BaselineMetrics(baseline.metrics_dict(np.where(scored, res_s, np.nan), np.where(scored, res_c, np.nan),
+                                                 radial, {}, central, [ids[k] for k in keep], len(ids), 0.0))

@@ -46,10 +46,13 @@ import numpy as np
 from spherecat.calib.calibfile import write_calibration
 from spherecat.calib.calibrate import CalibrationResult, calibrate, initial_poses, perturbed_mirror
 from spherecat.calib.detect import detect_dataset
+from spherecat.model.camera import INTRINSICS
 from spherecat.io.atomic import write_json
+from spherecat.io.camerafile import camera_dict
 from spherecat.render.render import render_scene
 from spherecat.render.truth import load_truth
 from spherecat.report import figures, report
+from spherecat.report.cli import full_view_figure
 from spherecat.report.report import Figure
 from spherecat.scene.scenefile import load_scene
 from spherecat.verify import hooks, modelcheck
@@ -356,7 +359,7 @@ def validate_scene(scene_path, out_dir, *, progress=True, prefix="", **kwargs) -
         checks = check_limits(doc["metrics"], plan.limits)
         rows = _judge(plan, doc, checks)
         doc["timings_s"] = {**steps.times, "total": time.perf_counter() - t_start}
-        report.write(incoming, report.validation_report(doc, figs), doc)
+        report.write(incoming, report.build_report(doc, figs), doc)
     return RunResult(plan.scene.name, plan.out_dir, doc, checks, rows, doc["passed"])
 
 
@@ -414,10 +417,20 @@ def _document(plan: Plan, mc: dict, cmp: TruthComparison, render: dict) -> dict:
                   "sensor": scene.sensor.model},
         "suite": plan.suite, "projector": plan.projector.name, "calibrator": plan.calibrator.name, "started": None,
         "host": _host(), "timings_s": {}, "render": render, "metrics": metrics, **cmp.summary,
-        "views": cmp.views, "model_checks": mc,
+        "views": cmp.views, "model_checks": mc, "camera": _camera_record(scene.camera, cmp.calibration.calib),
         "residuals": {"normality": res.normality, **{k.split(".", 1)[1]: v for k, v in res.metrics().items()
                                                      if k.startswith("residuals.") and "normality" not in k}},
     }
+
+
+def _camera_record(true_camera, calib: hooks.CalibrationOutput) -> dict:
+    """The intrinsics the calibration used: the true ones, or those it refined."""
+    result = calib.result
+    if isinstance(result, CalibrationResult) and result.refined_intrinsics and result.camera is not None:
+        std = dict(zip(INTRINSICS, result.intrinsics_std.tolist()))
+        return {**camera_dict(result.camera), "source": "the scene's true camera, refined by the calibration",
+                "refined": list(result.refined_intrinsics), "std": std}
+    return {**camera_dict(true_camera), "source": "the scene's true camera (truth.json)", "refined": []}
 
 
 def _judge(plan: Plan, doc: dict, checks: list) -> list | None:
@@ -491,6 +504,8 @@ def _figures(truth, data_dir: Path, cmp: TruthComparison, doc: dict) -> dict:
         "the recovered ones (red, dashed); camera frame, mm.",
         figures.rig(center, radius, truth.board.points, poses.true_poses, poses.est_poses,
                     image_size=truth.camera.size, K=truth.camera.K))
+    for v, image, det, rep in zip(doc["views"], images, cmp.detection.detected, res.reprojected):
+        out.update(full_view_figure(v, image, det, rep))
     if doc.get("benchmark"):
         out["throughput"] = Figure(
             "throughput", "Figure 4: forward and backward projection throughput",
