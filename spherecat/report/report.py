@@ -335,7 +335,7 @@ def _mirror_section(rep: Report, doc: dict, figures: dict) -> None:
         row = [name, pm(e, s)]
         if tv is not None:
             err = e - tv[k]
-            row += [tv[k], err, abs(err) / s if s else None]
+            row += [f"{tv[k]:.10g}", err, abs(err) / s if s else None]  # the truth as given
         rows.append(row)
     for key, label, scale in (("center_distance", "centre distance |c| (mm)", 1.0),
                               ("vertex_distance", "vertex distance |c| - r (mm)", 1.0),
