@@ -8,6 +8,7 @@ import numpy as np
 
 import spherecat as sc
 from spherecat.calib import calibrate as cal
+from spherecat.calib.calibfile import calibration_dict
 from spherecat.model.camera import RATIONAL_INTRINSICS
 from spherecat.render.synthetic import synthetic_observations
 from spherecat.scene.scenefile import load_scene
@@ -31,5 +32,5 @@ def test_refines_rational_intrinsics_to_the_truth():
     assert res.refined_intrinsics == ("fx", "fy", "k4") and res.names[-3:] == ["fx", "fy", "k4"]
     assert res.intrinsics_std.shape == (13,)
     assert np.isnan(res.intrinsics_std[[2, 3, 4, 5, 6, 7, 8, 9, 11, 12]]).all()
-    doc = cal.calibration_dict(res)["intrinsics"]
+    doc = calibration_dict(res)["intrinsics"]
     assert doc["names"] == list(RATIONAL_INTRINSICS) and len(doc["values"]) == 13
