@@ -32,6 +32,8 @@ _API: dict[str, tuple[str, str]] = {
     "detect": ("spherecat.calib.detect", "detect_dataset"),
     "calibrate": ("spherecat.calib.calibrate", "calibrate_dataset"),
     "validate": ("spherecat.verify.validate", "validate_scene"),
+    "panorama_maps": ("spherecat.unwarp.maps", "panorama_maps"),
+    "perspective_maps": ("spherecat.unwarp.maps", "perspective_maps"),
 }
 
 __all__ = [*_API, "__version__"]

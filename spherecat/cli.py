@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("spherecat.calib.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
     "validate": ("spherecat.verify.cli", "run the whole chain on a scene, report, and check the thresholds"),
     "sweep": ("spherecat.verify.sweep", "run the chain over parameter values on a Dask cluster"),
+    "unwarp": ("spherecat.unwarp.cli", "panoramas and virtual perspective views from a calibrated rig's images"),
 }
 
 #: Exit status of a run stopped by Ctrl-C: 128 + SIGINT, as shells report it.
