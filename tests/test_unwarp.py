@@ -18,6 +18,7 @@ import json
 import math
 import re
 
+import cv2
 import numpy as np
 import pytest
 
@@ -26,9 +27,11 @@ from conftest import PAPER_CENTER, paper_camera
 from spherecat.cli import main
 from spherecat.io.images import read_png, write_png
 from spherecat.model.reference import project_reference
+from spherecat.render.render import scene_dict, use_variant
 from spherecat.render.truth import view_truth, write_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.unwarp.cli import load_rig
+from spherecat.unwarp.environment import checker_bitmap, corner_grid, envmap_emitter, grid_deviation
 from spherecat.unwarp.maps import maps_for_points, panorama_frame, surface_points
 from test_cli import QUICK, refused, tree
 
@@ -291,3 +294,71 @@ def test_unwarp_refuses_bad_input_and_writes_nothing(truth_dir, tmp_path, capsys
     assert main(["unwarp", truth, ramp]) == 2 and "--out" in capsys.readouterr().err
     assert tree(tmp_path) == before and tree(truth_dir) == inputs
 
+
+
+# ------------------------------------------------------------- the known environment
+
+@pytest.fixture(scope="module")
+def variant():
+    return use_variant("auto")
+
+
+def envmap_values(emitter, directions):
+    """Mitsuba's radiance (3, n) of an envmap for camera-frame directions (n, 3) pointing out."""
+    import drjit as dr
+    import mitsuba as mi
+
+    si = dr.zeros(mi.SurfaceInteraction3f, len(directions))
+    si.wi = mi.Vector3f(*[mi.Float(np.ascontiguousarray(-directions[:, k])) for k in range(3)])
+    return np.array(emitter.eval(si))
+
+
+def test_envmap_rotation_puts_every_texel_at_its_panorama_direction(variant):
+    """A bitmap whose channels hold the texel's own row and panorama column, read back by
+    Mitsuba at the panorama directions of random (theta, phi): row = v (H - 1) and column
+    = the panorama's fractional column (the marked-pixel test of shared/notes/round2.md,
+    with every texel marked)."""
+    import mitsuba as mi
+
+    rig = sc.Rig(sc.Camera([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]], None, (640, 480)),
+                 sc.SphericalMirror((20.0, -30.0, 250.0), 40.0))
+    W, H = 64, 32
+    rows = np.repeat(np.arange(H, dtype=np.float32)[:, None], W, axis=1)
+    cols = np.repeat(np.arange(W, dtype=np.float32)[None, ::-1], H, axis=0)   # bitmap column c = panorama W-1-c
+    emitter = mi.load_dict(envmap_emitter(rig, np.stack([rows, cols, np.zeros_like(rows)], axis=-1)))
+    rng = np.random.default_rng(3)
+    theta, phi = rng.uniform(-math.pi + 0.2, math.pi - 0.2, 300), rng.uniform(-1.5, 1.5, 300)
+    x, y, z = issue_frame(rig.mirror.center)
+    d = (np.cos(phi) * np.cos(theta))[:, None] * x + (np.cos(phi) * np.sin(theta))[:, None] * y \
+        + np.sin(phi)[:, None] * z
+    value = envmap_values(emitter, d)
+    # float32 texture arithmetic: about 1e-5 texel.
+    assert np.max(np.abs(value[0] - (math.pi / 2 - phi) / math.pi * (H - 1))) < 1e-4
+    assert np.max(np.abs(value[1] - ((theta + math.pi) / (2 * math.pi) * W - 0.5))) < 1e-4
+
+
+def test_checker_environment_corners_lie_on_the_predicted_panorama_grid(variant):
+    """Issue 14 item 5 on a small scene: the quick scene's rig sees only the checker at
+    infinity (Mitsuba's ray tracing); unwarped with the true rig at D = inf, the checker
+    corners found in the panorama (saddle fit from the predicted grid) lie on the grid
+    the definition predicts, within the issue's 0.3 px RMS (measured 0.03 px at 16 spp)."""
+    import mitsuba as mi
+
+    scene = load_scene(QUICK)
+    squares, size, latitude = (32, 16), (1024, 256), (-math.pi / 3, math.pi / 3)
+    d = scene_dict(scene, None, variant=variant, spp=16)
+    d["environment"] = envmap_emitter(scene.rig, checker_bitmap(squares, (2048, 1025)))
+    image = np.array(mi.render(mi.load_dict(d), spp=16), dtype=np.float32)
+    grey = image.mean(axis=2) if image.ndim == 3 else image
+    map_x, map_y = sc.panorama_maps(scene.rig, size, math.inf, latitude)
+    panorama = cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR)
+    predicted, _ = corner_grid(squares, size, latitude)
+    grid = grid_deviation(panorama, map_x >= 0, predicted, 8.0)
+    assert grid.used.sum() >= 150
+    assert grid.rms_px <= 0.3 and grid.max_px <= 1.0
+    # The check sees a 2 px error: the bitmap turned by 4 of its 2048 columns (2 panorama px).
+    d["environment"] = envmap_emitter(scene.rig, np.roll(checker_bitmap(squares, (2048, 1025)), 4, axis=1))
+    turned = np.array(mi.render(mi.load_dict(d), spp=16), dtype=np.float32)
+    turned = cv2.remap(turned.mean(axis=2) if turned.ndim == 3 else turned, map_x, map_y, cv2.INTER_LINEAR)
+    off = grid_deviation(turned, map_x >= 0, predicted, 8.0)
+    assert abs(np.median(off.deviation[off.used, 0]) + 2.0) < 0.1 and off.rms_px > 1.9

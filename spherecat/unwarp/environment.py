@@ -1,0 +1,144 @@
+"""A known environment at infinity, and the check that a panorama puts it where it belongs.
+
+The environment is a longitude-latitude checker in the panorama frame of
+:mod:`spherecat.unwarp.maps`: ``squares = (n_lon, n_lat)`` squares over the whole
+sphere of directions, square (a, b) white where a + b is even, with a counted from
+longitude -pi and b from latitude +pi/2 (towards the camera). Its inner corners lie at
+``theta = -pi + 2 pi a / n_lon`` and ``phi = pi/2 - pi b / n_lat``, so in a W x H
+panorama of latitudes (lo, hi) at D = inf they must lie on the regular grid
+``x = (theta + pi) W / (2 pi) - 0.5``, ``y = (hi - phi) H / (hi - lo) - 0.5``
+(:func:`corner_grid`).
+
+It is rendered as Mitsuba's ``envmap`` emitter. Mitsuba's local frame (measured,
+shared/notes/round2.md): ``u = atan2(l_x, -l_z) / 2pi mod 1``, ``v = acos(l_y) / pi``,
+and (measured here, by a bitmap whose value is its own row and column index, to 1e-5
+texel) bitmap column c is centred at ``u = (c + 0.5) / W`` while row r lies at
+``v = r / (H - 1)``: the rows run from pole to pole inclusive, not at (r + 0.5) / H.
+The bitmap is interpolated bilinearly. With l = (d.y_p, d.z_p, d.x_p), u = (pi - theta)
+/ 2pi: the bitmap's column c is the panorama's longitude of column W - 1 - c (the
+panorama's longitude turns the other way round its up axis than Mitsuba's u), and the
+map from l to d, columns (y_p, z_p, x_p), is a proper rotation (det +1):
+:func:`envmap_to_world`. spherecat's Mitsuba scenes have the camera's axes, with the
+mirror centre at the origin, as world axes, so that rotation is the emitter's
+``to_world``.
+
+Exact edges under bilinear interpolation: the checker is ``(1 + U V) / 2`` with U and
+V the signed square waves of longitude and latitude, each sampled as a linear ramp two
+texels wide across every edge (:func:`_wave`). Interpolating a separable product is the
+product of the interpolated factors, and a ramp two texels wide is linear between the
+two samples that bracket its edge, so the interpolated U and V cross zero exactly at the
+edges, wherever these fall between samples: the corners sit exactly where they are
+defined (a point-sampled step would put them up to half a texel off).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from spherecat.calib.saddle import SaddleStatus, refine_saddle
+from spherecat.model.rig import Rig
+from spherecat.unwarp.maps import panorama_frame
+
+
+def _wave(position: np.ndarray, texels_per_square: float, edges: tuple[int, int]) -> np.ndarray:
+    """Signed square wave (-1)^floor(position) with a linear ramp two texels wide across
+    each edge; ``position`` in squares, edges at the integers within ``edges`` (inclusive)."""
+    nearest = np.clip(np.round(position), *edges)
+    sign = 1.0 - 2.0 * (nearest % 2)
+    return sign * np.clip((position - nearest) * texels_per_square, -1.0, 1.0)
+
+
+def checker_bitmap(squares: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) float32 RGB bitmap of the lon-lat checker for Mitsuba's envmap (1 white,
+    0 black), sampled where Mitsuba reads its texels (see the module)."""
+    (n_lon, n_lat), (W, H) = squares, size
+    theta = math.pi - (np.arange(W) + 0.5) * (2 * math.pi / W)      # bitmap column c
+    phi = math.pi / 2 - np.arange(H) * (math.pi / (H - 1))          # bitmap row r
+    U = _wave((theta + math.pi) / (2 * math.pi) * n_lon, W / n_lon, (0, n_lon))
+    V = _wave((math.pi / 2 - phi) / math.pi * n_lat, (H - 1) / n_lat, (1, n_lat - 1))
+    grey = (0.5 * (1.0 + V[:, None] * U[None, :])).astype(np.float32)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+def envmap_to_world(rig: Rig) -> np.ndarray:
+    """4x4 ``to_world`` of the envmap: its local frame onto the panorama frame (see the module)."""
+    x_p, y_p, z_p = panorama_frame(rig)
+    out = np.eye(4)
+    out[:3, :3] = np.stack([y_p, z_p, x_p], axis=1)
+    return out
+
+
+def envmap_emitter(rig: Rig, bitmap: np.ndarray) -> dict:
+    """The Mitsuba ``envmap`` emitter dict of a bitmap in Mitsuba's layout, e.g.
+    :func:`checker_bitmap` (Mitsuba imported here)."""
+    import mitsuba as mi
+
+    return {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(bitmap, dtype=np.float32)),
+            "to_world": mi.ScalarTransform4f(envmap_to_world(rig).tolist())}
+
+
+def corner_grid(squares: tuple[int, int], size: tuple[int, int], latitude: tuple[float, float]):
+    """The checker's inner corners in a W x H panorama of latitudes (lo, hi) rad, at D = inf.
+
+    Returns (pixels (n, 2), indices (n, 2) of (a, b)): corners strictly inside the
+    latitude range, the seam at theta = -pi (the panorama's left and right edges) left out.
+    """
+    (n_lon, n_lat), (W, H), (lo, hi) = squares, size, latitude
+    a = np.arange(1, n_lon)
+    b = np.arange(1, n_lat)
+    phi = math.pi / 2 - math.pi * b / n_lat
+    b = b[(phi > lo) & (phi < hi)]
+    aa, bb = np.meshgrid(a, b, indexing="xy")
+    theta = -math.pi + 2 * math.pi * aa / n_lon
+    phi = math.pi / 2 - math.pi * bb / n_lat
+    pixels = np.stack([(theta + math.pi) * W / (2 * math.pi) - 0.5, (hi - phi) * H / (hi - lo) - 0.5], axis=-1)
+    return pixels.reshape(-1, 2), np.stack([aa, bb], axis=-1).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class GridDeviation:
+    """Checker corners found in a panorama against the grid the definition predicts.
+
+    predicted, found: (n, 2) panorama pixels (found NaN where not measured); used: (n,)
+    bool, corners whose whole window was seen in the mirror and refined; deviation:
+    (n, 2) found - predicted, px; rms_px, max_px: over the used corners (radial).
+    """
+
+    predicted: np.ndarray
+    found: np.ndarray
+    used: np.ndarray
+    deviation: np.ndarray
+    rms_px: float
+    max_px: float
+
+
+def grid_deviation(panorama: np.ndarray, seen: np.ndarray, predicted: np.ndarray,
+                   half_window: float) -> GridDeviation:
+    """Refine the checker's corners in ``panorama`` (H, W) from the predicted grid and
+    measure how far they are from it.
+
+    seen: (H, W) bool, the panorama's pixels that have a source pixel (map >= 0). A
+    corner counts only where every pixel within ``half_window`` + 3 px (the saddle fit's
+    window and its smoothing) is seen. The saddle fit (:mod:`spherecat.calib.saddle`,
+    with the edges' curvature, as the mirror bends them) finds the centre of point
+    symmetry of the junction, whatever the start within the window.
+    """
+    H, W = seen.shape
+    reach = int(math.ceil(half_window + 3))
+    ok = np.zeros(len(predicted), bool)
+    for k, (u, v) in enumerate(np.round(predicted).astype(int)):
+        if reach <= u < W - reach and reach <= v < H - reach:
+            ok[k] = seen[v - reach:v + reach + 1, u - reach:u + reach + 1].all()
+    found = np.full(predicted.shape, np.nan)
+    if ok.any():
+        fit = refine_saddle(panorama, predicted[ok], half_window, curved=True)
+        found[ok] = np.where((fit.status == SaddleStatus.OK)[:, None], fit.points, np.nan)
+    used = np.isfinite(found).all(axis=1)
+    deviation = found - predicted
+    radial = np.linalg.norm(deviation[used], axis=1)
+    return GridDeviation(predicted, found, used, deviation,
+                         float(np.sqrt(np.mean(radial**2))) if used.any() else math.nan,
+                         float(radial.max()) if used.any() else math.nan)
