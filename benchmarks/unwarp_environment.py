@@ -8,9 +8,13 @@ the paper scene (reports/paper/calib.json, whose camera is the scene's). The che
 corners are found by the saddle fit started on the predicted grid, and their deviation
 from it is reported in panorama pixels and, mapped through the maps, in image pixels.
 
-Then the non-central parallax, from the model alone: for a scene on a sphere of radius
-D_true about the mirror centre unwarped as if at D = inf, the image-pixel distance
-between the two forward projections of each panorama direction, against D_true.
+Then finite depth: the same checker on an emitting cylinder of radius 300 mm about the
+mirror's axis (corners at height 300 tan(phi)), rendered, unwarped on that cylinder,
+its corners found against the same grid; carried through the maps into the image, they
+give the measured image position of every corner, against which the forward
+projections of the corners' directions on cylinders of other assumed radii show the
+non-central parallax of a wrong depth. And, from the model alone, the parallax of a
+scene on a sphere of radius D_true unwarped as if at D = inf.
 
 Usage::
 
@@ -39,50 +43,79 @@ from spherecat.io.atomic import write_bytes, write_json  # noqa: E402
 from spherecat.io.images import write_png  # noqa: E402
 from spherecat.render.render import scene_dict, use_variant  # noqa: E402
 from spherecat.scene.scenefile import load_scene  # noqa: E402
-from spherecat.unwarp.environment import checker_bitmap, corner_grid, envmap_emitter, grid_deviation  # noqa: E402
+from spherecat.unwarp.environment import (checker_bitmap, corner_grid, cylinder_checker_bitmap,  # noqa: E402
+                                          cylinder_wall, envmap_emitter, grid_deviation)
 from spherecat.unwarp.maps import maps_for_points, surface_points  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SQUARES, SIZE, LATITUDE = (32, 16), (2048, 512), (-math.pi / 3, math.pi / 3)
 BITMAP = (4096, 2049)
 HALF_WINDOW = 8.0
+CYLINDER_MM = 300.0
+#: The wall's extent along the axis: latitudes up to 75 degrees on either side.
+CYLINDER_HEIGHTS = (-CYLINDER_MM * math.tan(math.radians(75)), CYLINDER_MM * math.tan(math.radians(75)))
+ASSUMED_MM = (100.0, 200.0, 250.0, 300.0, 350.0, 500.0, 1000.0, 3000.0, math.inf)
 
 
-def render_checker(scene, spp: int) -> np.ndarray:
-    """(H, W) float32 grey render of the scene's mirror in the checker environment."""
+def render_checker(scene, spp: int, cylinder: bool = False) -> np.ndarray:
+    """(H, W) float32 grey render of the scene's mirror in the checker environment, or
+    inside the checker cylinder (no environment)."""
     import mitsuba as mi
 
     variant = use_variant("auto")
     d = scene_dict(scene, None, variant=variant, spp=spp)
-    d["environment"] = envmap_emitter(scene.rig, checker_bitmap(SQUARES, BITMAP))
+    if cylinder:
+        d.pop("environment", None)
+        bitmap = cylinder_checker_bitmap(SQUARES, CYLINDER_MM, CYLINDER_HEIGHTS, (4096, 4096))
+        d["wall"] = cylinder_wall(scene.rig, bitmap, CYLINDER_MM, CYLINDER_HEIGHTS)
+    else:
+        d["environment"] = envmap_emitter(scene.rig, checker_bitmap(SQUARES, BITMAP))
     image = np.array(mi.render(mi.load_dict(d), spp=spp), dtype=np.float32)
     return image.mean(axis=2) if image.ndim == 3 else image
 
 
-def image_deviation(rig, maps, grid, indices) -> np.ndarray:
-    """Image-pixel distance (n,) between the found corners carried through the maps
-    (bilinearly) and the exact FP of the corners' directions (NaN where not used)."""
-    found = grid.found[grid.used].astype(np.float32)
-    carried = np.stack([cv2.remap(m, found[:, :1], found[:, 1:], cv2.INTER_LINEAR)[:, 0] for m in maps], -1)
-    a, b = indices[grid.used, 0], indices[grid.used, 1]
-    theta, phi = -math.pi + 2 * math.pi * a / SQUARES[0], math.pi / 2 - math.pi * b / SQUARES[1]
-    dirs = np.stack([np.cos(phi) * np.cos(theta), np.cos(phi) * np.sin(theta), np.sin(phi)], -1)
-    exact = np.stack(maps_for_points(rig, surface_points(rig, dirs, math.inf, "sphere")), -1)
-    out = np.full(len(grid.used), np.nan)
-    out[grid.used] = np.linalg.norm(carried - exact, axis=1)
-    return out
+def corner_directions(indices: np.ndarray) -> np.ndarray:
+    """Panorama-frame unit directions (n, 3) of the checker corners (a, b)."""
+    theta = -math.pi + 2 * math.pi * indices[:, 0] / SQUARES[0]
+    phi = math.pi / 2 - math.pi * indices[:, 1] / SQUARES[1]
+    return np.stack([np.cos(phi) * np.cos(theta), np.cos(phi) * np.sin(theta), np.sin(phi)], -1)
 
 
-def check(rig, image: np.ndarray) -> tuple[dict, np.ndarray, object]:
-    maps = sc.panorama_maps(rig, SIZE, math.inf, LATITUDE)
+def carried(maps, points: np.ndarray) -> np.ndarray:
+    """Panorama pixels (n, 2) carried through the maps (bilinearly) into image pixels."""
+    pts = points.astype(np.float32)
+    return np.stack([cv2.remap(m, pts[:, :1], pts[:, 1:], cv2.INTER_LINEAR)[:, 0] for m in maps], -1)
+
+
+def check(rig, image: np.ndarray, depth: float = math.inf, surface: str = "sphere"):
+    """(summary, panorama, grid, image pixels of the found corners) of one unwarping."""
+    maps = sc.panorama_maps(rig, SIZE, depth, LATITUDE, surface)
     panorama = cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR)
     predicted, indices = corner_grid(SQUARES, SIZE, LATITUDE)
     grid = grid_deviation(panorama, maps[0] >= 0, predicted, HALF_WINDOW)
-    in_image = image_deviation(rig, maps, grid, indices)
+    found = np.full(predicted.shape, np.nan)
+    found[grid.used] = carried(maps, grid.found[grid.used])
+    exact = np.stack(maps_for_points(rig, surface_points(rig, corner_directions(indices), depth, surface)), -1)
+    in_image = np.linalg.norm(found - exact, axis=1)[grid.used]
     summary = {"corners": int(len(predicted)), "used": int(grid.used.sum()), "rms_px": grid.rms_px,
                "max_px": grid.max_px, "mean_px": np.mean(grid.deviation[grid.used], axis=0).tolist(),
-               "image_rms_px": float(np.sqrt(np.nanmean(in_image**2))), "image_max_px": float(np.nanmax(in_image))}
-    return summary, panorama, grid
+               "image_rms_px": float(np.sqrt(np.mean(in_image**2))), "image_max_px": float(np.max(in_image))}
+    return summary, panorama, grid, (found, indices)
+
+
+def assumed_depth_error(rig, found: np.ndarray, indices: np.ndarray) -> list[dict]:
+    """Image-pixel distance between the measured corners (found, NaN where not) and their
+    directions' FP on cylinders of the assumed radii."""
+    used = np.isfinite(found).all(axis=1)
+    rows = []
+    for depth in ASSUMED_MM:
+        pixels = np.stack(maps_for_points(rig, surface_points(rig, corner_directions(indices[used]), depth,
+                                                              "cylinder")), -1)
+        ok = pixels[:, 0] >= 0
+        error = np.linalg.norm(pixels[ok] - found[used][ok], axis=1)
+        rows.append({"assumed_mm": None if math.isinf(depth) else depth, "corners": int(ok.sum()),
+                     "rms_px": float(np.sqrt(np.mean(error**2))), "max_px": float(error.max())})
+    return rows
 
 
 def parallax(rig, depths=(100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0)) -> list[dict]:
@@ -98,8 +131,8 @@ def parallax(rig, depths=(100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0))
     return rows
 
 
-def figure(path: Path, results: dict, grids: dict, rows: list[dict]) -> None:
-    fig, axes = plt.subplots(3, 1, figsize=(11, 11), gridspec_kw={"height_ratios": [1, 1, 1.1]})
+def figure(path: Path, results: dict, grids: dict, rows: list[dict], assumed: list[dict]) -> None:
+    fig, axes = plt.subplots(4, 1, figsize=(11, 14), gridspec_kw={"height_ratios": [1, 1, 1.1, 1.1]})
     for ax, (name, grid) in zip(axes[:2], grids.items()):
         used = grid.used
         ax.quiver(grid.predicted[used, 0], grid.predicted[used, 1], grid.deviation[used, 0],
@@ -118,6 +151,16 @@ def figure(path: Path, results: dict, grids: dict, rows: list[dict]) -> None:
     axes[2].set_title("non-central parallax of the paper rig (model)")
     axes[2].grid(True, which="both", alpha=0.3)
     axes[2].legend()
+    depth = [r["assumed_mm"] or 1e5 for r in assumed]
+    axes[3].semilogx(depth, [r["rms_px"] for r in assumed], marker="o", label="RMS")
+    axes[3].semilogx(depth, [r["max_px"] for r in assumed], marker="o", label="max")
+    axes[3].set_yscale("symlog", linthresh=0.1)
+    axes[3].set_xlabel("assumed cylinder radius (mm; 1e5 stands for inf)")
+    axes[3].set_ylabel("image px")
+    axes[3].set_title(f"rendered checker cylinder of radius {CYLINDER_MM:g} mm: corners against the FP at the "
+                      "assumed radius")
+    axes[3].grid(True, which="both", alpha=0.3)
+    axes[3].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -135,6 +178,17 @@ def markdown(doc: dict) -> str:
                      f"({r['mean_px'][0]:+.4f}, {r['mean_px'][1]:+.4f}) | {r['image_rms_px']:.4f} | "
                      f"{r['image_max_px']:.4f} |")
     lines += ["", "Target (true rig): RMS <= 0.3 px in the panorama.", "",
+              f"Checker cylinder of radius {CYLINDER_MM:g} mm ({doc['cylinder_spp']} spp), true rig, unwarped on "
+              "that cylinder:", "", "| corners used | RMS px | max px | mean (x, y) px | image RMS px | image max px |",
+              "|---:|---:|---:|---:|---:|---:|",
+              "| {used}/{corners} | {rms_px:.4f} | {max_px:.4f} | ({m0:+.4f}, {m1:+.4f}) | {image_rms_px:.4f} | "
+              "{image_max_px:.4f} |".format(**doc["cylinder"], m0=doc["cylinder"]["mean_px"][0],
+                                           m1=doc["cylinder"]["mean_px"][1]), "",
+              "The same corners (image positions measured in the render) against their FP on a cylinder of the "
+              "assumed radius:", "", "| assumed mm | corners | RMS px | max px |", "|---:|---:|---:|---:|"]
+    lines += [f"| {r['assumed_mm'] if r['assumed_mm'] else 'inf'} | {r['corners']} | {r['rms_px']:.3f} | "
+              f"{r['max_px']:.3f} |" for r in doc["assumed_depth"]]
+    lines += ["",
               "Non-central parallax (model): a scene at D unwarped at D = inf, image pixels.", "",
               "| D mm | mean px | 95% px | max px |", "|---:|---:|---:|---:|"]
     lines += [f"| {r['depth_mm']:g} | {r['mean_px']:.3f} | {r['p95_px']:.3f} | {r['max_px']:.3f} |"
@@ -145,6 +199,7 @@ def markdown(doc: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--spp", type=int, default=64)
+    parser.add_argument("--cylinder-spp", type=int, default=16)
     parser.add_argument("--scene", type=Path, default=REPO / "scenes" / "paper.toml")
     parser.add_argument("--calib", type=Path, default=REPO / "reports" / "paper" / "calib.json")
     parser.add_argument("--out", type=Path, default=REPO / "reports" / "unwarp")
@@ -158,16 +213,19 @@ def main() -> None:
     render_s = time.perf_counter() - start
     results, grids, panoramas = {}, {}, {}
     for name, rig in rigs.items():
-        results[name], panoramas[name], grids[name] = check(rig, image)
+        results[name], panoramas[name], grids[name], _ = check(rig, image)
+    wall = render_checker(scene, args.cylinder_spp, cylinder=True)
+    cylinder, _, _, (found, indices) = check(scene.rig, wall, CYLINDER_MM, "cylinder")
+    assumed = assumed_depth_error(scene.rig, found, indices)
     rows = parallax(scene.rig)
     doc = {"spp": args.spp, "variant": use_variant("auto"), "render_s": render_s, "results": results,
-           "parallax": rows, "calibration": str(args.calib.relative_to(REPO) if args.calib.is_relative_to(REPO)
+           "cylinder_spp": args.cylinder_spp, "cylinder": cylinder, "assumed_depth": assumed, "parallax": rows, "calibration": str(args.calib.relative_to(REPO) if args.calib.is_relative_to(REPO)
                                                  else args.calib)}
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "environment.json", doc)
     write_bytes(args.out / "environment.md", markdown(doc).encode("utf-8"))
     write_png(args.out / "panorama.png", np.clip(panoramas["true"] * 255 + 0.5, 0, 255).astype(np.uint8))
-    figure(args.out / "deviation.png", results, grids, rows)
+    figure(args.out / "deviation.png", results, grids, rows, assumed)
     print(markdown(doc))
 
 

@@ -31,7 +31,8 @@ from spherecat.render.render import scene_dict, use_variant
 from spherecat.render.truth import view_truth, write_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.unwarp.cli import load_rig
-from spherecat.unwarp.environment import checker_bitmap, corner_grid, envmap_emitter, grid_deviation
+from spherecat.unwarp.environment import (checker_bitmap, corner_grid, cylinder_checker_bitmap, cylinder_wall,
+                                          envmap_emitter, grid_deviation)
 from spherecat.unwarp.maps import maps_for_points, panorama_frame, surface_points
 from test_cli import QUICK, refused, tree
 
@@ -362,3 +363,29 @@ def test_checker_environment_corners_lie_on_the_predicted_panorama_grid(variant)
     turned = cv2.remap(turned.mean(axis=2) if turned.ndim == 3 else turned, map_x, map_y, cv2.INTER_LINEAR)
     off = grid_deviation(turned, map_x >= 0, predicted, 8.0)
     assert abs(np.median(off.deviation[off.used, 0]) + 2.0) < 0.1 and off.rms_px > 1.9
+
+
+def test_checker_cylinder_corners_lie_on_the_grid_of_the_cylinder_maps(variant):
+    """Finite depth against Mitsuba: the checker on an emitting cylinder of radius 300 mm
+    about the mirror's axis, its corners at height 300 tan(phi_b); unwarped on that
+    cylinder, the corners lie on the same grid (0.056 px RMS measured); unwarped at
+    D = inf they do not (the non-central parallax, tens of pixels at 300 mm)."""
+    import mitsuba as mi
+
+    scene = load_scene(QUICK)
+    squares, size, latitude, radius = (32, 16), (1024, 256), (-math.pi / 3, math.pi / 3), 300.0
+    heights = (-radius * math.tan(math.radians(75)), radius * math.tan(math.radians(75)))
+    d = scene_dict(scene, None, variant=variant, spp=16)
+    d.pop("environment", None)
+    d["wall"] = cylinder_wall(scene.rig, cylinder_checker_bitmap(squares, radius, heights, (2048, 2048)),
+                              radius, heights)
+    image = np.array(mi.render(mi.load_dict(d), spp=16), dtype=np.float32)
+    grey = image.mean(axis=2) if image.ndim == 3 else image
+    predicted, _ = corner_grid(squares, size, latitude)
+    results = {}
+    for depth in (radius, math.inf):
+        map_x, map_y = sc.panorama_maps(scene.rig, size, depth, latitude, "cylinder")
+        results[depth] = grid_deviation(cv2.remap(grey, map_x, map_y, cv2.INTER_LINEAR), map_x >= 0, predicted, 8.0)
+    assert results[radius].used.sum() >= 150
+    assert results[radius].rms_px <= 0.3 and results[radius].max_px <= 1.0
+    assert results[math.inf].used.sum() < 0.5 * results[radius].used.sum() or results[math.inf].rms_px > 2.0

@@ -1,4 +1,10 @@
-"""A known environment at infinity, and the check that a panorama puts it where it belongs.
+"""Known environments, and the check that a panorama puts them where they belong.
+
+Two renderable targets: the checker below at infinity (:func:`checker_bitmap`,
+:func:`envmap_emitter`), and the same checker on an emitting cylinder of finite radius D
+about the mirror's axis, its corners at height D tan(phi_b), which a panorama on that
+cylinder (``surface="cylinder"``) shows on the same grid (:func:`cylinder_checker_bitmap`,
+:func:`cylinder_wall`).
 
 The environment is a longitude-latitude checker in the panorama frame of
 :mod:`spherecat.unwarp.maps`: ``squares = (n_lon, n_lat)`` squares over the whole
@@ -43,24 +49,76 @@ from spherecat.model.rig import Rig
 from spherecat.unwarp.maps import panorama_frame
 
 
-def _wave(position: np.ndarray, texels_per_square: float, edges: tuple[int, int]) -> np.ndarray:
-    """Signed square wave (-1)^floor(position) with a linear ramp two texels wide across
-    each edge; ``position`` in squares, edges at the integers within ``edges`` (inclusive)."""
-    nearest = np.clip(np.round(position), *edges)
-    sign = 1.0 - 2.0 * (nearest % 2)
-    return sign * np.clip((position - nearest) * texels_per_square, -1.0, 1.0)
+def _square_wave(samples: np.ndarray, edges: np.ndarray, above: np.ndarray) -> np.ndarray:
+    """Signed square wave at ``samples`` (texel units) with a linear ramp two texels wide
+    across each edge: ``(-1)^above[m] clip(x - edges[m], -1, 1)`` for the nearest edge m,
+    where ``above[m]`` is the index of the square beyond edge m (towards larger x)."""
+    nearest = np.argmin(np.abs(samples[:, None] - edges[None, :]), axis=1)
+    sign = 1.0 - 2.0 * (above[nearest] % 2)
+    return sign * np.clip(samples - edges[nearest], -1.0, 1.0)
+
+
+def _squares(squares) -> tuple[int, int]:
+    """(n_lon, n_lat): an even number of squares round (so that the seam is an edge), >= 2 of latitude."""
+    n_lon, n_lat = squares
+    if n_lon < 2 or n_lon % 2 or n_lat < 2:
+        raise ValueError(f"squares: expected an even n_lon >= 2 and n_lat >= 2, got {squares}")
+    return int(n_lon), int(n_lat)
+
+
+def _checker(U: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """(rows, columns, 3) float32 RGB checker (1 + U V) / 2 from the two square waves."""
+    grey = (0.5 * (1.0 + V[:, None] * U[None, :])).astype(np.float32)
+    return np.repeat(grey[:, :, None], 3, axis=2)
 
 
 def checker_bitmap(squares: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
     """(H, W, 3) float32 RGB bitmap of the lon-lat checker for Mitsuba's envmap (1 white,
     0 black), sampled where Mitsuba reads its texels (see the module)."""
-    (n_lon, n_lat), (W, H) = squares, size
-    theta = math.pi - (np.arange(W) + 0.5) * (2 * math.pi / W)      # bitmap column c
-    phi = math.pi / 2 - np.arange(H) * (math.pi / (H - 1))          # bitmap row r
-    U = _wave((theta + math.pi) / (2 * math.pi) * n_lon, W / n_lon, (0, n_lon))
-    V = _wave((math.pi / 2 - phi) / math.pi * n_lat, (H - 1) / n_lat, (1, n_lat - 1))
-    grey = (0.5 * (1.0 + V[:, None] * U[None, :])).astype(np.float32)
-    return np.repeat(grey[:, :, None], 3, axis=2)
+    (n_lon, n_lat), (W, H) = _squares(squares), size
+    a, b = np.arange(n_lon + 1), np.arange(1, n_lat)
+    # Bitmap column c is panorama column W - 1 - c; square a spans longitude texels [a, a + 1) W / n_lon.
+    U = _square_wave(W - 0.5 - np.arange(W), a * (W / n_lon), a)
+    # Row r lies at r texels from the pole towards the camera; square b spans [b, b + 1) (H - 1) / n_lat.
+    V = _square_wave(np.arange(H, dtype=float), b * ((H - 1) / n_lat), b)
+    return _checker(U, V)
+
+
+def cylinder_checker_bitmap(squares: tuple[int, int], radius: float, heights: tuple[float, float],
+                            size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) float32 RGB bitmap for Mitsuba's cylinder of :func:`cylinder_wall`: the
+    checker whose corners lie at longitude theta_a and height ``radius tan(phi_b)``, so that
+    a panorama on that cylinder shows the same grid as the environment's.
+
+    Mitsuba's bitmap texture puts texel (r, c) at uv = ((c + 0.5)/W, (r + 0.5)/H), row 0
+    at v = 0; the cylinder's u is its local azimuth / 2 pi in [0, 1) (local x = x_p), v
+    its local height (0 at ``heights[0]``, 1 at ``heights[1]``, mm along z_p).
+    """
+    (n_lon, n_lat), (W, H), (h0, h1) = _squares(squares), size, heights
+    k = np.arange(n_lon + 1)
+    # u = (theta mod 2 pi) / 2 pi: beyond the edge at u = k / n_lon lies square a = k + n_lon / 2 (mod n_lon).
+    U = _square_wave(np.arange(W) + 0.5, k * (W / n_lon), k + n_lon // 2)
+    b = np.arange(1, n_lat)
+    edge = (radius * np.tan(math.pi / 2 - math.pi * b / n_lat) - h0) / (h1 - h0) * H
+    V = _square_wave(np.arange(H) + 0.5, edge, b - 1)          # beyond edge b (higher) is square b - 1
+    return _checker(U, V)
+
+
+def cylinder_wall(rig: Rig, bitmap: np.ndarray, radius: float, heights: tuple[float, float]) -> dict:
+    """Mitsuba shape dict: an emitting cylinder of ``radius`` mm about the mirror's axis,
+    from ``heights[0]`` to ``heights[1]`` mm along z_p from the mirror centre, lit side
+    inwards, textured with ``bitmap`` (Mitsuba imported here)."""
+    import mitsuba as mi
+
+    x_p, y_p, z_p = panorama_frame(rig)
+    h0, h1 = heights
+    to_world = np.eye(4)
+    to_world[:3, :3] = np.stack([radius * x_p, radius * y_p, (h1 - h0) * z_p], axis=1)
+    to_world[:3, 3] = h0 * z_p
+    texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(bitmap, dtype=np.float32)),
+               "raw": True, "wrap_mode": "repeat"}
+    return {"type": "cylinder", "flip_normals": True, "to_world": mi.ScalarTransform4f(to_world.tolist()),
+            "bsdf": {"type": "diffuse", "reflectance": 0.0}, "emitter": {"type": "area", "radiance": texture}}
 
 
 def envmap_to_world(rig: Rig) -> np.ndarray:
