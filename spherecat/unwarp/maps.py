@@ -28,8 +28,8 @@ Depth surfaces
 ``"cylinder"``: P on the cylinder of radius D about the axis through c along a, i.e.
 ``P = c + D d / |d_perp|`` with d_perp the part of d orthogonal to a (height
 ``D tan(phi)`` for a panorama row). ``D = inf`` is a direction at infinity: the point is
-placed at :data:`FAR` |c| along d, where the model treats a point as a direction (its
-reflection point moves by about |c| r / |P| <= 1e-20 r, below float64 rounding).
+placed at :data:`FAR` |c| along d, where it is a direction to float64 precision (its
+reflection point moves by about |c| r / |P| = 1e-20 r).
 
 Maps
 ----
@@ -52,8 +52,10 @@ from scipy.spatial.transform import Rotation
 
 from spherecat.model.rig import Rig
 
-#: D = inf: a point at FAR |c| along the direction stands for the direction (the
-#: distance beyond which spherecat's FP treats a point as a direction).
+#: D = inf: a point at FAR |c| along the direction stands for the direction. Its
+#: reflection point differs from the direction's by about |c| r / (FAR |c|) = 1e-20 r,
+#: below float64 rounding; the squares the FP forms stay near 1e45 mm^2, far from
+#: overflow (measured: the pixel of a point at 1e15 mm and at 1e100 mm agree to 1e-8 px).
 FAR = 1e20
 #: Map sizes above this many pixels are refused before anything is allocated: the
 #: FP's float64 working set is about 150 bytes a pixel (2.5 GB at this size).
