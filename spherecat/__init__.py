@@ -33,6 +33,8 @@ _API: dict[str, tuple[str, str]] = {
     "calibrate": ("spherecat.calib.calibrate", "calibrate_dataset"),
     "load_calibration": ("spherecat.calib.calibfile", "load_calibration"),
     "validate": ("spherecat.verify.validate", "validate_scene"),
+    "panorama_maps": ("spherecat.unwarp.maps", "panorama_maps"),
+    "perspective_maps": ("spherecat.unwarp.maps", "perspective_maps"),
 }
 
 __all__ = [*_API, "__version__"]

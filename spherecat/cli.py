@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("spherecat.report.cli", "the report of a calibrated folder without truth: DIR/report.html"),
     "validate": ("spherecat.verify.cli", "run the whole chain on a scene, report, and check the thresholds"),
     "sweep": ("spherecat.verify.sweep", "run the chain over parameter values on a Dask cluster"),
+    "unwarp": ("spherecat.unwarp.cli", "panoramas and virtual perspective views from a calibrated rig's images"),
 }
 
 #: Exit status of a run stopped by Ctrl-C: 128 + SIGINT, as shells report it.
