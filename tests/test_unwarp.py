@@ -24,10 +24,13 @@ import pytest
 
 import spherecat as sc
 from conftest import PAPER_CENTER, paper_camera
+from spherecat.calib.calibfile import write_calibration
+from spherecat.calib.calibrate import calibrate, perturbed_mirror
 from spherecat.cli import main
 from spherecat.io.images import read_png, write_png
 from spherecat.model.reference import project_reference
 from spherecat.render.render import scene_dict, use_variant
+from spherecat.render.synthetic import synthetic_observations
 from spherecat.render.truth import view_truth, write_truth
 from spherecat.scene.scenefile import load_scene
 from spherecat.unwarp.cli import load_rig
@@ -189,7 +192,7 @@ def test_perspective_view_frame(paper_rig):
 def test_perspective_view_towards_the_camera_sees_the_mirror_vertex(paper_rig):
     map_x, map_y = sc.perspective_maps(paper_rig, (101, 101), 30.0, 0.0, 90.0, 0.0, math.inf)
     c = np.array(PAPER_CENTER)
-    vertex = paper_rig.camera.project(c - 50.0 * c / np.linalg.norm(c))
+    vertex = paper_rig.camera.project(c - 50.0 * c / np.linalg.norm(c)).pixels
     assert np.hypot(map_x[50, 50] - vertex[0], map_y[50, 50] - vertex[1]) < 1e-3
 
 
@@ -262,13 +265,15 @@ def test_unwarp_command_writes_the_remapped_image_and_the_maps(truth_dir, tmp_pa
     assert np.all(image[map_x < 0] == 0)
 
 
-def test_unwarp_reads_a_calib_json_with_the_camera_beside_it(truth_dir, tmp_path):
-    (tmp_path / "truth.json").write_bytes((truth_dir / "truth.json").read_bytes())
-    calib = tmp_path / "calib.json"
-    calib.write_text(json.dumps({"mirror": {"center": [-2.0, -8.0, 285.0], "radius": 50.5}}))
+def test_unwarp_reads_a_self_contained_calib_json(truth_dir, tmp_path):
+    """A calib.json of spherecat calibrate carries its camera: unwarp needs nothing beside it."""
+    scene = load_scene(QUICK)
+    observations = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=0.05, seed=2)
+    result = calibrate(scene.rig.with_mirror(perturbed_mirror(scene.mirror, 1)), scene.board, observations)
+    calib = write_calibration(result, tmp_path / "calib.json")
     rig = load_rig(calib)
-    assert rig.camera == load_rig(truth_dir / "truth.json").camera
-    assert rig.mirror == sc.SphericalMirror((-2.0, -8.0, 285.0), 50.5)
+    assert rig.camera == scene.camera
+    assert rig.mirror == result.mirror
     assert main(["unwarp", str(calib), str(truth_dir / "ramp.png"), "--mode", "perspective",
                  "--pitch", "20", "--out", str(tmp_path / "v")]) == 0
     image = read_png(tmp_path / "v" / "ramp_perspective.png")

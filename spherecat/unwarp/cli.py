@@ -1,10 +1,8 @@
 """``spherecat unwarp CALIB IMAGE... --mode panorama|perspective --out DIR``.
 
-CALIB is a truth.json (the rig as rendered) or a calib.json (the calibrated mirror, with
-the intrinsics it refined, if it did). calib.json carries no camera: it comes from
-``--camera FILE`` (a truth.json, or a camera file of :mod:`spherecat.io.camerafile`), or
-by default from the truth.json beside calib.json or in ``renders/`` beside it (the
-layouts of ``spherecat calibrate`` and ``spherecat validate``). Each IMAGE is remapped with the maps of :mod:`spherecat.unwarp.maps`
+CALIB is a truth.json (the rig as rendered) or a calib.json (the calibrated rig, read
+with :func:`spherecat.calib.calibfile.load_calibration`: calib.json holds its camera).
+Each IMAGE is remapped with the maps of :mod:`spherecat.unwarp.maps`
 (``cv2.remap``, bilinear, black where the map is -1) and written to DIR as
 ``<stem>_<mode>.png`` (``.exr`` for an EXR input, kept linear float). ``--save-maps
 FILE.npz`` keeps the maps (``map_x``, ``map_y`` float32 and ``meta``, a JSON string
@@ -25,15 +23,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from spherecat.calib.calibfile import load_calibration
 from spherecat.cli import command
 from spherecat.io.atomic import write_bytes
-from spherecat.io.camerafile import load_camera
 from spherecat.io.images import read_exr, read_png, write_exr, write_png
 from spherecat.io.outputs import output_dir, output_file
 from spherecat.model.camera import Camera
-from spherecat.model.mirror import SphericalMirror
 from spherecat.model.rig import Rig
-from spherecat.render.truth import TRUTH_FILE, load_truth
+from spherecat.render.truth import load_truth
 from spherecat.unwarp.maps import panorama_maps, perspective_maps
 
 MODES = ("panorama", "perspective")
@@ -41,7 +38,7 @@ MODES = ("panorama", "perspective")
 
 def add_arguments(parser) -> None:
     """Arguments of ``spherecat unwarp``."""
-    parser.add_argument("calib", metavar="CALIB", help="calib.json (camera from truth.json beside it) or truth.json")
+    parser.add_argument("calib", metavar="CALIB", help="calib.json (spherecat calibrate) or truth.json (spherecat render)")
     parser.add_argument("images", metavar="IMAGE", nargs="*", help="images of the rig to unwarp (PNG, EXR, ...)")
     parser.add_argument("--mode", choices=MODES, default="panorama", help="what to make (default panorama)")
     parser.add_argument("--out", metavar="DIR", default=None, help="output folder (needed with images)")
@@ -57,65 +54,19 @@ def add_arguments(parser) -> None:
     for angle, text in (("yaw", "longitude"), ("pitch", "latitude"), ("roll", "turn about the optical axis")):
         parser.add_argument(f"--{angle}", type=float, default=0.0, metavar="DEG",
                             help=f"view: {text}, degrees, in the panorama frame (default 0)")
-    parser.add_argument("--camera", metavar="FILE", default=None,
-                        help="with a calib.json: the camera (truth.json or camera file; default the truth.json "
-                             "beside CALIB or in renders/ beside it)")
     parser.add_argument("--save-maps", metavar="FILE.npz", default=None, help="also write the maps to this file")
 
 
-def load_rig(path: str | Path, camera_file: str | Path | None = None) -> Rig:
-    """The rig of a truth.json or a calib.json (camera from ``camera_file`` or the default
-    truth.json, see the module); ValueError ``FILE: field: problem``."""
+def load_rig(path: str | Path) -> Rig:
+    """The rig of a truth.json or a calib.json; ValueError ``FILE: field: problem``."""
     path = Path(path)
-    data = _read_json(path)
-    if "camera" in data:
-        return load_truth(path).rig
-    return _calibrated_rig(path, data, _camera(path, camera_file))
-
-
-def camera_candidates(calib: Path) -> list[Path]:
-    """Where a calib.json's camera is looked for by default: truth.json beside it, or in renders/."""
-    return [calib.parent / TRUTH_FILE, calib.parent / "renders" / TRUTH_FILE]
-
-
-def _camera(calib: Path, camera_file: str | Path | None) -> Camera:
-    if camera_file is None:
-        found = [p for p in camera_candidates(calib) if p.is_file()]
-        if not found:
-            raise ValueError(f"{calib}: camera: calib.json has no camera and there is no "
-                             f"{' or '.join(map(str, camera_candidates(calib)))}; give --camera FILE")
-        camera_file = found[0]
-    camera_file = Path(camera_file)
-    if camera_file.suffix.lower() == ".json" and "camera" in _read_json(camera_file):
-        return load_truth(camera_file).camera
-    return load_camera(camera_file).camera
-
-
-def _read_json(path: Path):
-    """The parsed JSON of ``path`` (a ``{}`` stands in for a top level that is not an object)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ValueError(f"{path}: (file): cannot read it: {exc}") from None
-    return data if isinstance(data, dict) else {}
-
-
-def _calibrated_rig(path: Path, data, camera: Camera) -> Rig:
-    """calib.json's mirror (and refined intrinsics) seen by ``camera``."""
-    mirror = data.get("mirror")
-    if not isinstance(mirror, dict):
-        raise ValueError(f"{path}: mirror: expected the calibrated mirror {{center, radius}}, got {mirror!r}")
-    try:
-        mirror = SphericalMirror(mirror.get("center"), mirror.get("radius"))
-    except ValueError as exc:
-        raise ValueError(f"{path}: mirror: {exc}") from None
-    intrinsics = data.get("intrinsics")
-    if isinstance(intrinsics, dict) and intrinsics.get("refined"):
-        try:
-            camera = Camera.from_intrinsics(np.asarray(intrinsics.get("values"), dtype=np.float64), camera.size)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: intrinsics.values: {exc}") from None
-    return Rig(camera, mirror)
+    if isinstance(data, dict) and "schema" in data:
+        return load_calibration(path).rig
+    return load_truth(path).rig
 
 
 def compute_maps(rig: Rig, args) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -156,7 +107,7 @@ def _check_arguments(args) -> tuple[list[Path], Path | None, Path | None]:
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ValueError(f"images: two inputs would both be written as {', '.join(twice)}; rename one")
-    inputs = [args.calib, args.camera, *camera_candidates(Path(args.calib)), *images]
+    inputs = [args.calib, *images]
     out = None
     if images:
         if args.out is None:
@@ -178,7 +129,7 @@ def _read(path: Path, camera: Camera) -> np.ndarray:
 def run(args) -> int:
     """``spherecat unwarp``: 0 when every image was written, 2 for bad input or output."""
     images, out, maps_file = _check_arguments(args)
-    rig = load_rig(args.calib, args.camera)
+    rig = load_rig(args.calib)
     sources = [_read(p, rig.camera) for p in images]
     map_x, map_y, meta = compute_maps(rig, args)
     if maps_file is not None:
