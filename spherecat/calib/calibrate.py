@@ -106,6 +106,7 @@ STATUSES = {
     "max_nfev": "least_squares stopped at its evaluation limit",
     "at_bound": "a mirror parameter ended on its bound: the start (or the bounds) is too far off",
     "diverged": "the fit ended with an implausible reprojection error or lost most corners",
+    "ill_conditioned": "the data do not determine a parameter: its std exceeds REL_STD_MAX of its scale",
     "init_failed": "the initial mirror explains too few views to start (their resection failed)",
     "too_few_views": "fewer than 2 usable views, or fewer residuals than unknowns",
     "no_detections": "no view has usable corners",
@@ -136,6 +137,22 @@ HUBER_K = 1.345
 MIN_SIGMA_PX = 1e-3
 #: Rejection rounds (plain fit on the inliers, re-test every corner) before stopping.
 MAX_REJECTION_ROUNDS = 5
+#: Identifiability (module doc, "Identifiability"): an unknown is undetermined when its
+#: std exceeds this fraction of its scale (``_scales``). Measured at 0.015 px on synthetic
+#: observations: every scene in scenes/, with or without refined intrinsics, and the paper
+#: scene's boards pushed out to 450-900 mm stay at <= 0.044 (that placement's cz; the paper
+#: scene refined: fx 0.011), except far_small with refined intrinsics (fx +- 7 %, cz 0.073: a long lens
+#: whose focal length trades with the centre's distance), while the issue's undetermined
+#: fit (quick, refined intrinsics, fx 2 % off) gives 0.09-0.23 on synthetic data.
+REL_STD_MAX = 0.05
+#: Degeneracy warning (module doc, "Degeneracy"): corr(r, |c|) above this, or std(r) above
+#: DEGENERATE_RADIUS_REL_STD of r.
+DEGENERATE_CORR = 0.999
+DEGENERATE_RADIUS_REL_STD = 0.005
+#: Noise (px per coordinate) that weights the priors in the fits before the robust noise
+#: estimate exists: the detector's measured error on the paper scene's renders
+#: (reports/calibration/accuracy.md). The last fit weights them with the estimate itself.
+PRIOR_START_PX = 0.015
 CALIB_FILE = "calib.json"
 
 
@@ -174,6 +191,15 @@ class CalibrationResult:
     outliers: [(id, corner index, reprojection distance px at the optimum)] of the
     corners rejected by the outlier rule, left out of the final fit and the statistics.
     noise_sigma_px: the robust (MAD) per-coordinate noise estimate the rule used.
+    intrinsics_uncertainty: "included" (a camera covariance is in ``covariance``),
+        "exact" (declared exact) or "left out" (the error bars assume exact intrinsics
+        that nobody vouched for). covariance_sources: what ``covariance`` includes, of
+        "detection noise", "radius prior", "intrinsics prior", "intrinsics (propagated)".
+    warnings: the degeneracy warnings (module doc, "Degeneracy"), also in ``message``.
+    identifiability: {"worst", "relative_std", "partner", "corr", "message",
+        "condition_number"}: the worst-determined unknown (largest std over its scale),
+        its most correlated partner, and the column-equilibrated Jacobian's condition number.
+    radius_prior: the (R, SIGMA) prior used, mm, or None.
     """
 
     mirror: object | None
@@ -216,6 +242,11 @@ class CalibrationResult:
     rig: object | None = None
     outliers: list = field(default_factory=list)
     noise_sigma_px: float = float("nan")
+    intrinsics_uncertainty: str = "left out"
+    covariance_sources: tuple = ("detection noise",)
+    warnings: list = field(default_factory=list)
+    identifiability: dict = field(default_factory=dict)
+    radius_prior: tuple | None = None
 
 
 def perturbed_mirror(mirror, seed, center_mm=PERTURB_CENTER_MM, radius_frac=PERTURB_RADIUS_FRAC):
@@ -282,18 +313,59 @@ def _intrinsic_indices(refine_intrinsics):
     return tuple(INTRINSICS.index(n) for n in dict.fromkeys(names))
 
 
+@dataclass(frozen=True)
+class Priors:
+    """Gaussian priors on some unknowns, added to the fit as prior residuals.
+
+    radius: (R, SIGMA) mm, or None. intrinsics: (indices into ``INTRINSICS`` (k,), mean
+    (k,), covariance (k, k) in px / none), or None; only the refined intrinsics among
+    them enter the fit (the fixed ones are propagated, module doc "Uncertainty").
+    A prior's residuals are ``noise_px * L^-1 (x - mean)`` (L the Cholesky factor of its
+    covariance): in px, so that at the fit's noise they weigh as the prior's sigma says.
+    """
+
+    radius: tuple | None = None
+    intrinsics: tuple | None = None
+
+    def rows(self, problem, x, noise_px):
+        """(residuals (k,), Jacobian (k, n) dense) of the priors at ``x``, in px."""
+        res, jac = [], []
+        if self.radius is not None:
+            row = np.zeros(problem.n_params)
+            row[3] = noise_px / self.radius[1]
+            res.append([noise_px * (x[3] - self.radius[0]) / self.radius[1]])
+            jac.append(row[None])
+        if self.intrinsics is not None:
+            idx, mean, cov = self.intrinsics
+            refined = [int(np.flatnonzero(problem.intr_idx == i)[0]) for i in idx if i in problem.intr_idx]
+            if refined:
+                keep = [k for k, i in enumerate(idx) if i in problem.intr_idx]
+                w = noise_px * np.linalg.inv(np.linalg.cholesky(cov[np.ix_(keep, keep)]))
+                cols = 4 + 6 * problem.n_views + np.asarray(refined)
+                rows = np.zeros((len(keep), problem.n_params))
+                rows[:, cols] = w
+                res.append(w @ (x[cols] - mean[keep]))
+                jac.append(rows)
+        if not res:
+            return np.zeros(0), np.zeros((0, problem.n_params))
+        return np.concatenate(res), np.vstack(jac)
+
+
 class CalibrationProblem:
     """The bundle adjustment's residuals and sparse Jacobian, for a fixed corner set.
 
     rig0: sc.Rig (its camera gives the fixed intrinsics and the image size). board:
     Board. views: [(id, pixels (N, 2), usable (N,) bool)] as :func:`check_observations`
     returns them. intrinsics: indices into ``INTRINSICS`` of the refined intrinsics.
-    Parameter vector: ``pack(mirror_params, poses, intrinsics)``. Residual order: corner
-    by corner in view order, (u, v) each, in px.
+    priors: :class:`Priors` whose rows :meth:`fun`/:meth:`jac` append, weighted by
+    ``prior_px`` (px); :meth:`evaluate` gives the corners' rows only. Parameter vector:
+    ``pack(mirror_params, poses, intrinsics)``. Residual order: corner by corner in view
+    order, (u, v) each, in px; the priors' rows last.
     """
 
-    def __init__(self, rig0, board, views, intrinsics=()):
+    def __init__(self, rig0, board, views, intrinsics=(), priors=None, prior_px=PRIOR_START_PX):
         self.rig0, self.board = rig0, board
+        self.priors, self.prior_px = priors or Priors(), prior_px
         self.ids = [v[0] for v in views]
         self.intr_idx = np.asarray(intrinsics, dtype=int)
         self.n_views = len(views)
@@ -329,7 +401,9 @@ class CalibrationProblem:
 
     @property
     def sparsity(self):
-        return self.csr(np.ones(self._indices.size))
+        pattern = self.csr(np.ones(self._indices.size))
+        prior = self.priors.rows(self, np.zeros(self.n_params), 1.0)[1] != 0
+        return scipy.sparse.vstack([pattern, scipy.sparse.csr_matrix(prior.astype(float))], format="csr")
 
     def rig_at(self, x):
         """The rig for parameters ``x``, or None where they make no valid mirror or camera."""
@@ -372,41 +446,44 @@ class CalibrationProblem:
         return res, visible, self.csr(data.ravel())
 
     def fun(self, x):
-        """Residuals only (what the finite-difference runs evaluate)."""
-        return self.evaluate(x)[0]
+        """Residuals, the priors' rows last (what the finite-difference runs evaluate)."""
+        return np.r_[self.evaluate(x)[0], self.priors.rows(self, x, self.prior_px)[0]]
 
     def fun_with_jacobian(self, x):
         """Residuals, keeping the Jacobian for the ``jac`` call least_squares makes next."""
         res, _, jac = self.evaluate(x, jacobian=True)
-        self._cache = (x.copy(), jac)
-        return res
+        p_res, p_jac = self.priors.rows(self, x, self.prior_px)
+        self._cache = (x.copy(), scipy.sparse.vstack([jac, scipy.sparse.csr_matrix(p_jac)], format="csr"))
+        return np.r_[res, p_res]
 
     def jac(self, x):
-        if self._cache is not None and np.array_equal(self._cache[0], x):
-            jac = self._cache[1]
-        else:
-            jac = self.evaluate(x, jacobian=True)[2]
+        if self._cache is None or not np.array_equal(self._cache[0], x):
+            self.fun_with_jacobian(x)
+        jac = self._cache[1]
         return jac.toarray() if self.dense else jac
 
 
 def _covariance(jac_dense, cost, m, n):
-    """s^2 (J^T J)^-1 with column equilibration. Unknowns touched by a direction the data
-    do not determine (relative singular value < 1e-12) get an infinite variance."""
+    """(s^2 (J^T J)^-1, note, condition number of the column-equilibrated J), with
+    ``s^2 = 2 cost / (m - n)``. ``jac_dense`` may carry prior rows below the m residual
+    rows (weighted by s). Unknowns touched by a direction the data do not determine
+    (relative singular value < 1e-12) get an infinite variance."""
     if m <= n:
-        return np.full((n, n), np.nan), "no covariance: fewer residuals than unknowns"
+        return np.full((n, n), np.nan), "no covariance: fewer residuals than unknowns", float("inf")
     scale = np.linalg.norm(jac_dense, axis=0)
     scale[scale == 0] = 1.0
     _, s, vt = np.linalg.svd(jac_dense / scale, full_matrices=False)
     keep = s > s[0] * 1e-12
     cov = 2.0 * cost / (m - n) * ((vt[keep].T / s[keep] ** 2) @ vt[keep]) / np.outer(scale, scale)
+    kappa = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
     if keep.all():
-        return cov, ""
+        return cov, "", kappa
     lost = (vt[~keep] ** 2).sum(axis=0) > 1e-6
     cov[lost, :] = np.nan
     cov[:, lost] = np.nan
     cov[lost, lost] = np.inf
     return cov, (f"the Jacobian is rank-deficient ({int((~keep).sum())} directions): "
-                 f"{int(lost.sum())} unknowns undetermined")
+                 f"{int(lost.sum())} unknowns undetermined"), kappa
 
 
 def _derived(params, cov4):
@@ -429,20 +506,144 @@ def _derived(params, cov4):
     return derived, corr
 
 
+def _radius_prior(radius_prior):
+    """(R, SIGMA) as floats, or None; ValueError naming ``radius_prior`` otherwise."""
+    if radius_prior is None:
+        return None
+    try:
+        r, sigma = (float(v) for v in radius_prior)
+    except (TypeError, ValueError):
+        raise ValueError(f"radius_prior: expected (R, SIGMA) in mm, got {radius_prior!r}") from None
+    if not (math.isfinite(r) and math.isfinite(sigma) and r > 0 and sigma > 0):
+        raise ValueError(f"radius_prior: expected R > 0 and SIGMA > 0 (mm), got ({r:g}, {sigma:g})")
+    return r, sigma
+
+
+def _intrinsics_covariance(camera_covariance, camera, exact):
+    """(indices into INTRINSICS (k,), the camera's values (k,), covariance (k, k)), or None.
+
+    ``camera_covariance``: an object with ``names``/``covariance`` or a pair (names, cov).
+    Intrinsics with zero variance (OpenCV's "not estimated") are left out as exact.
+    Raises ValueError naming ``camera_covariance`` (or ``intrinsics_exact``)."""
+    if camera_covariance is None:
+        return None
+    if exact:
+        raise ValueError("intrinsics_exact: the intrinsics cannot be exact and have a covariance")
+    names, cov = (camera_covariance.names, camera_covariance.covariance) \
+        if hasattr(camera_covariance, "covariance") else camera_covariance
+    if cov is None:
+        return None
+    names = list(names)
+    bad = [n for n in names if n not in INTRINSICS]
+    if bad or len(set(names)) != len(names):
+        raise ValueError(f"camera_covariance: names: expected distinct names from {INTRINSICS}, got {names}")
+    cov = np.array(cov, dtype=np.float64)
+    if cov.shape != (len(names), len(names)) or not np.isfinite(cov).all() or not np.allclose(cov, cov.T):
+        raise ValueError(f"camera_covariance: covariance: expected a finite symmetric "
+                         f"({len(names)}, {len(names)}) matrix, got shape {cov.shape}")
+    keep = np.flatnonzero(np.diag(cov) != 0)
+    cov = cov[np.ix_(keep, keep)]
+    if np.linalg.eigvalsh(cov).min(initial=1.0) <= 0 if cov.size else False:
+        raise ValueError("camera_covariance: covariance: not positive definite")
+    idx = np.array([INTRINSICS.index(names[k]) for k in keep], dtype=int)
+    return (idx, camera.intrinsics[idx], cov) if idx.size else None
+
+
+def _propagate(problem, started, x, rows, j_px, cov, noise):
+    """(covariance with the fixed intrinsics' covariance propagated, its sources).
+
+    First order at the optimum: the unknowns move by ``A dK`` with
+    ``A = -(J^T J + P)^-1 J^T J_K = -(cov / s^2) J^T J_K`` when the fixed intrinsics move
+    by dK, so ``cov += A Sigma_K A^T`` (module doc, "Uncertainty")."""
+    priors = problem.priors
+    sources = ["detection noise"] + (["radius prior"] if priors.radius is not None else [])
+    if priors.intrinsics is None:
+        return cov, tuple(sources)
+    idx, _, sigma_k = priors.intrinsics
+    fixed = [k for k, i in enumerate(idx) if i not in problem.intr_idx]
+    if len(fixed) < len(idx):
+        sources.append("intrinsics prior")
+    rig = problem.rig_at(x)
+    if not fixed or rig is None:
+        return cov, tuple(sources)
+    full = CalibrationProblem(rig, problem.board, started, (*problem.intr_idx, *idx[fixed]))
+    j_k = full.evaluate(np.r_[x, rig.camera.intrinsics[idx[fixed]]], jacobian=True)[2][rows][:, x.size:].toarray()
+    a = -(cov / noise**2) @ (j_px.T @ j_k)
+    return cov + a @ sigma_k[np.ix_(fixed, fixed)] @ a.T, tuple(sources + ["intrinsics (propagated)"])
+
+
+def _intrinsics_uncertainty(priors, exact):
+    """CalibrationResult.intrinsics_uncertainty: "included", "exact" or "left out"."""
+    return "included" if priors.intrinsics is not None else "exact" if exact else "left out"
+
+
+def _scales(x, problem):
+    """(n,) the scale each unknown's std is judged against (module doc, "Identifiability"):
+    |c| for the centre, r for the radius, 1 rad for rotations, |t| for translations, fx
+    for the pixel intrinsics, and for a distortion term the coefficient that moves the
+    image's corner by its own radius (1 / rho^2 for k1, 1 / rho^4 for k2, 1 / rho^6 for
+    k3, 1 / (3 rho) for p1, p2; rho the corner's normalised radius), so that every
+    relative std reads as a relative image-scale or geometry error."""
+    cam = problem.rig0.camera
+    fx, fy, cx, cy = cam.intrinsics[:4]
+    rho = math.hypot(max(cx, cam.size[0] - 1 - cx) / fx, max(cy, cam.size[1] - 1 - cy) / fy)
+    per_term = {"k1": rho**-2, "k2": rho**-4, "k3": rho**-6, "p1": 1 / (3 * rho), "p2": 1 / (3 * rho)}
+    tvec = x[4:4 + 6 * problem.n_views].reshape(-1, 6)[:, 3:]
+    poses = np.c_[np.ones((problem.n_views, 3)), np.repeat(np.linalg.norm(tvec, axis=1)[:, None], 3, axis=1)]
+    intr = [per_term.get(INTRINSICS[i], fx) for i in problem.intr_idx]
+    return np.r_[np.full(3, np.linalg.norm(x[:3])), x[3], poses.ravel(), intr]
+
+
+def _identifiability(x, names, cov, problem):
+    """The worst-determined global unknown (mirror or intrinsic: largest std / scale, inf
+    where undetermined), its most correlated global partner and a message naming the pair.
+    The poses are nuisance unknowns: each slides with the mirror along the same valley."""
+    std = np.sqrt(np.abs(np.diag(cov)))
+    rel = np.where(np.isfinite(std), std / _scales(x, problem), np.inf)
+    poses = slice(4, 4 + 6 * problem.n_views)
+    rel[poses] = -np.inf
+    worst = int(np.argmax(rel))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov[worst] / (std[worst] * std)
+    corr[worst] = np.nan
+    corr[poses] = np.nan
+    partner = int(np.nanargmax(np.abs(corr))) if np.isfinite(corr).any() else worst
+    c = float(corr[partner])
+    pair = f"{names[worst]} and {names[partner]}: corr {c:.4f}" if partner != worst else names[worst]
+    message = (f"{names[worst]} is not determined: std {std[worst]:.3g} is {rel[worst]:.3g} of its scale "
+               f"(> {REL_STD_MAX:g}); the worst-determined combination is {pair}")
+    return {"worst": names[worst], "relative_std": float(rel[worst]), "partner": names[partner], "corr": c,
+            "message": message}
+
+
+def _degeneracy_warnings(x, cov):
+    """[warning] when corr(r, |c|) > DEGENERATE_CORR or std(r) > DEGENERATE_RADIUS_REL_STD r."""
+    corr = _derived(x[:4], cov[:4, :4])[1]
+    std_r, r = math.sqrt(abs(cov[3, 3])), x[3]
+    if not (corr > DEGENERATE_CORR or std_r > DEGENERATE_RADIUS_REL_STD * r):
+        return []
+    return [f"nearly degenerate design: corr(r, |c|) = {corr:.5f}, std(r) = {std_r:.3g} mm "
+            f"({100 * std_r / r:.2g} % of r): the radius trades against the centre's distance. What helps: "
+            f"boards closer to the mirror (views.distance about [{0.8 * r:.0f}, {2 * r:.0f}] mm, 0.8-2 r), "
+            "more tilt, or a radius prior (--radius-prior R SIGMA, mirror.radius_prior)"]
+
+
 def initial_poses(rig0, board, observations):
     """{id: PoseEstimate} from :func:`spherecat.calib.resection.estimate_pose` with ``rig0``."""
     views = check_observations(board, observations)
     return {view_id: estimate_pose(rig0, board, px, use) for view_id, px, use in views}
 
 
-def _empty_result(status, message, *, skipped, mirror0, t0, jacobian, tr_solver, n_views=0):
+def _empty_result(status, message, *, skipped, mirror0, t0, jacobian, tr_solver, priors, intrinsics_exact,
+                  n_views=0):
     nan = float("nan")
+    uncertainty = _intrinsics_uncertainty(priors, intrinsics_exact)
     return CalibrationResult(
         mirror=None, std=MirrorStd(np.full(3, nan), nan), poses=[], covariance=np.zeros((0, 0)),
         correlation_radius_center_distance=nan, residuals_px=[], rms_px=nan, mean_px=nan, max_px=nan,
         min_px=nan, n_points=0, n_views=n_views, nfev=0, njev=0, cost=nan, time_s=time.perf_counter() - t0,
         status=status, success=False, message=message, skipped=skipped, initial_mirror=mirror0,
-        jacobian=jacobian, tr_solver=tr_solver,
+        jacobian=jacobian, tr_solver=tr_solver, intrinsics_uncertainty=uncertainty, radius_prior=priors.radius,
     )
 
 
@@ -464,6 +665,9 @@ def calibrate(
     max_rms_px=3.0,
     initial=None,
     skipped=(),
+    radius_prior=None,
+    camera_covariance=None,
+    intrinsics_exact=False,
 ) -> CalibrationResult:
     """Calibrate the mirror and the board poses from detected corners.
 
@@ -482,6 +686,13 @@ def calibrate(
     max_rms_px: an RMS reprojection distance above this at the end is "diverged".
     initial: optional {id: PoseEstimate or Pose} to start from instead of resection.
     skipped: [(id, reason)] of views the caller already left out, carried into the result.
+    radius_prior: (R, SIGMA) mm, a Gaussian prior on the radius (a prior residual).
+    camera_covariance: the covariance of ``rig0``'s intrinsics, an object with ``names``
+        and ``covariance`` (a :class:`spherecat.io.camerafile.CameraFile`) or a pair
+        (names, (k, k) covariance); refined intrinsics get it as a prior, the others
+        are propagated into the covariance (module doc, "Uncertainty").
+    intrinsics_exact: True declares the intrinsics exact (no covariance to include);
+        without it or a covariance the result says that the error bars leave them out.
     Returns a :class:`CalibrationResult`; bad arguments raise ValueError naming them.
     """
     # The matrices here are small (at most a few thousand by a few hundred): BLAS threads
@@ -491,11 +702,13 @@ def calibrate(
         return _calibrate(rig0, board, observations, bounds=bounds, refine_intrinsics=refine_intrinsics,
                           jacobian=jacobian, jac_sparsity=jac_sparsity, x_scale=x_scale, tr_solver=tr_solver,
                           ftol=ftol, xtol=xtol, gtol=gtol, max_nfev=max_nfev, max_rms_px=max_rms_px,
-                          initial=initial, skipped=skipped)
+                          initial=initial, skipped=skipped, radius_prior=radius_prior,
+                          camera_covariance=camera_covariance, intrinsics_exact=intrinsics_exact)
 
 
 def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian, jac_sparsity, x_scale, tr_solver,
-               ftol, xtol, gtol, max_nfev, max_rms_px, initial, skipped):
+               ftol, xtol, gtol, max_nfev, max_rms_px, initial, skipped, radius_prior, camera_covariance,
+               intrinsics_exact):
     t0 = time.perf_counter()
     if jacobian not in ("analytic", "2-point", "3-point"):
         raise ValueError(f"jacobian: expected 'analytic', '2-point' or '3-point', got {jacobian!r}")
@@ -508,10 +721,13 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
     mirror0 = rig0.mirror
     lo_m, hi_m = mirror_bounds(mirror0, bounds)
     intr_idx = _intrinsic_indices(refine_intrinsics)
+    intr_cov = _intrinsics_covariance(camera_covariance, rig0.camera, intrinsics_exact)
+    priors = Priors(_radius_prior(radius_prior), intr_cov)
     views_all = check_observations(board, observations)
     skipped = list(skipped)
     n_given = len(views_all) + len(skipped)
-    common = dict(mirror0=mirror0, t0=t0, jacobian=jacobian, tr_solver=tr_solver)
+    common = dict(mirror0=mirror0, t0=t0, jacobian=jacobian, tr_solver=tr_solver, priors=priors,
+                  intrinsics_exact=bool(intrinsics_exact))
 
     views = []
     for view_id, px, use in views_all:
@@ -540,7 +756,7 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
             why = "; ".join(f"{i}: {r}" for i, r in reasons.items())
             return _empty_result(status, f"{len(chosen)} usable views (need >= {MIN_VIEWS}); {why}",
                                  skipped=skipped + list(reasons.items()), n_views=len(chosen), **common)
-        stage = CalibrationProblem(rig, board, chosen, intr_idx)
+        stage = CalibrationProblem(rig, board, chosen, intr_idx, priors)
         m, n = stage.shape
         if m <= n:
             if problem is not None:
@@ -560,6 +776,9 @@ def _calibrate(rig0, board, observations, *, bounds, refine_intrinsics, jacobian
     common["jac_sparsity"] = bool(jac_sparsity) if jacobian != "analytic" else None
     problem, sol, started, common["outliers"], common["sigma"] = _reject_outliers(
         problem, sol, started, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
+    if problem.priors.rows(problem, sol.x, 1.0)[0].size:
+        problem.prior_px = common["sigma"]
+        sol = _solve(problem, sol.x, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
     return _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx, max_rms_px, n_dropped,
                    counts, common)
 
@@ -675,7 +894,7 @@ def _reject_outliers(problem, sol, started, lo_m, hi_m, jacobian, jac_sparsity, 
             break
         out = flagged
         inliers = _drop(started, full, out)
-        problem = CalibrationProblem(full.rig0, full.board, inliers, full.intr_idx)
+        problem = CalibrationProblem(full.rig0, full.board, inliers, full.intr_idx, full.priors)
         sol = _solve(problem, x, lo_m, hi_m, jacobian, jac_sparsity, options, counts)
         x = sol.x
     dist = _outlier_test(full, x, out)[0]
@@ -701,7 +920,10 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
     r_vis = res[rows]
     cost = 0.5 * float(r_vis @ r_vis)
     m, n = int(rows.sum()), problem.n_params
-    cov, note = _covariance(jac[rows].toarray(), cost, m, n)
+    noise = math.sqrt(2.0 * cost / (m - n)) if m > n else 1.0
+    j_px = jac[rows].toarray()
+    fit_cov, note, kappa = _covariance(np.vstack([j_px, problem.priors.rows(problem, x, noise)[1]]), cost, m, n)
+    cov, sources = _propagate(problem, started, x, rows, j_px, fit_cov, noise)
     std = np.sqrt(np.diag(cov))
     derived, corr = _derived(x[:4], cov[:4, :4])
 
@@ -722,6 +944,8 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         full[seen] = dist_all[problem.view == v]
         residuals.append((view_id, full))
     names += [INTRINSICS[i] for i in intr_idx]
+    ident = _identifiability(x, names, fit_cov, problem)
+    ident["condition_number"] = kappa
 
     n_invalid = int((~visible).sum())
     tol = 1e-9 * (1.0 + np.abs(x[:4]))
@@ -737,9 +961,17 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         status, message = "diverged", f"RMS reprojection distance {rms:.3g} px > max_rms_px = {max_rms_px:g}"
     elif sol.status < 0:
         status, message = "diverged", f"least_squares: {sol.message}"
+    elif ident["relative_std"] > REL_STD_MAX:
+        status, message = "ill_conditioned", ident["message"]
     else:
         status, message = "converged", f"least_squares: {sol.message}"
     notes = [note] if note else []
+    warnings = _degeneracy_warnings(x, fit_cov)
+    notes += [f"warning: {w}" for w in warnings]
+    uncertainty = _intrinsics_uncertainty(problem.priors, common["intrinsics_exact"])
+    if uncertainty == "left out":
+        notes.append("the error bars leave the intrinsics' uncertainty out (no camera covariance given, "
+                     "and the intrinsics were not declared exact)")
     if n_invalid:
         notes.append(f"{n_invalid} corners not visible at the optimum (left out of the statistics)")
     if n_dropped:
@@ -768,7 +1000,9 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         n_stages=counts["stages"],
         skipped=skipped, initial_mirror=common["mirror0"], jacobian=common["jacobian"],
         tr_solver=common["tr_solver"], jac_sparsity=common["jac_sparsity"], rig=rig,
-        outliers=common["outliers"], noise_sigma_px=common["sigma"],
+        outliers=common["outliers"], noise_sigma_px=common["sigma"], intrinsics_uncertainty=uncertainty,
+        covariance_sources=sources, warnings=warnings, identifiability=ident,
+        radius_prior=problem.priors.radius,
     )
 
 
