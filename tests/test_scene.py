@@ -103,7 +103,7 @@ def test_defaults_follow_the_schema(quick_data):
         model="ccd", bits=8, exposure=0.8, full_well=20000.0, shot_noise=True, read_noise=12.0,
         gain=255 / 20000.0, black_level=0.0, blur_sigma=0.0,
     )
-    assert scene.views.distance == (150.0, 450.0) and scene.views.max_tilt_deg == 45.0
+    assert scene.views.distance == (60.0, 150.0) and scene.views.max_tilt_deg == 45.0
     assert scene.board.border == 1.0
     sixteen = scene_from_dict(apply_overrides(data, {"camera.sensor.bits": 16}))
     assert sixteen.sensor.gain == pytest.approx(65535 / 20000)

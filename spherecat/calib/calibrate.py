@@ -82,6 +82,7 @@ board, and the nominal mirror, used only as the start before perturbation);
 
 from __future__ import annotations
 
+import argparse
 import math
 import time
 from dataclasses import dataclass, field
@@ -609,8 +610,9 @@ def _identifiability(x, names, cov, problem):
     corr[poses] = np.nan
     partner = int(np.nanargmax(np.abs(corr))) if np.isfinite(corr).any() else worst
     c = float(corr[partner])
-    pair = f"{names[worst]} and {names[partner]}: corr {c:.4f}" if partner != worst else names[worst]
-    message = (f"{names[worst]} is not determined: std {std[worst]:.3g} is {rel[worst]:.3g} of its scale "
+    label = [("mirror " if i < 4 else "camera ") + n for i, n in enumerate(names)]  # cx, cy name both
+    pair = f"{label[worst]} and {label[partner]}: corr {c:.4f}" if partner != worst else label[worst]
+    message = (f"{label[worst]} is not determined: std {std[worst]:.3g} is {rel[worst]:.3g} of its scale "
                f"(> {REL_STD_MAX:g}); the worst-determined combination is {pair}")
     return {"worst": names[worst], "relative_std": float(rel[worst]), "partner": names[partner], "corr": c,
             "message": message}
@@ -624,7 +626,7 @@ def _degeneracy_warnings(x, cov):
         return []
     return [f"nearly degenerate design: corr(r, |c|) = {corr:.5f}, std(r) = {std_r:.3g} mm "
             f"({100 * std_r / r:.2g} % of r): the radius trades against the centre's distance. What helps: "
-            f"boards closer to the mirror (views.distance about [{0.8 * r:.0f}, {2 * r:.0f}] mm, 0.8-2 r), "
+            f"boards closer to the mirror (views.distance 1.2-3 r = [{1.2 * r:.0f}, {3 * r:.0f}] mm, or nearer), "
             "more tilt, or a radius prior (--radius-prior R SIGMA, mirror.radius_prior)"]
 
 
@@ -955,14 +957,16 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
         status, message = "max_nfev", f"least_squares: {sol.message}"
     elif not np.isfinite(rms) or n_invalid > 0.5 * visible.size:
         status, message = "diverged", f"{n_invalid} of {visible.size} corners are not visible at the end"
+    elif ident["relative_std"] > REL_STD_MAX:  # before at_bound: a flat valley slides to a bound
+        status, message = "ill_conditioned", ident["message"]
+        if at_bound.size:
+            message += "; ended on the bound of " + ", ".join(names[i] for i in at_bound)
     elif at_bound.size:
         status, message = "at_bound", "ended on the bound of " + ", ".join(names[i] for i in at_bound)
     elif rms > max_rms_px:
         status, message = "diverged", f"RMS reprojection distance {rms:.3g} px > max_rms_px = {max_rms_px:g}"
     elif sol.status < 0:
         status, message = "diverged", f"least_squares: {sol.message}"
-    elif ident["relative_std"] > REL_STD_MAX:
-        status, message = "ill_conditioned", ident["message"]
     else:
         status, message = "converged", f"least_squares: {sol.message}"
     notes = [note] if note else []
@@ -1029,6 +1033,8 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
 
         s = load_scene(scene)
         camera, nominal, board = s.camera, s.mirror, s.board
+        if kwargs.get("radius_prior") is None:
+            kwargs["radius_prior"] = s.radius_prior
     else:
         truth = load_truth(directory)
         camera, nominal, board = truth.camera, truth.mirror, truth.board
@@ -1102,6 +1108,34 @@ def add_arguments(parser) -> None:
                         help="also refine " + ", ".join(DEFAULT_REFINED_INTRINSICS))
     parser.add_argument("--scene", metavar="SCENE", default=None,
                         help="scene file for the camera and board when DIR has no truth.json")
+    parser.add_argument("--radius-prior", nargs=2, type=float, metavar=("R", "SIGMA"), default=None,
+                        help="Gaussian prior on the radius, mm, e.g. a datasheet's 50 0.1 (default: the scene's "
+                             "mirror.radius_prior, if any)")
+    parser.add_argument("--intrinsics-std", nargs="+", type=_declared_std, metavar="NAME=STD", default=None,
+                        help="declared std of intrinsics (px for fx, fy, cx, cy; none for distortion terms), "
+                             "e.g. fx=17.2: included in the mirror's error bars")
+    parser.add_argument("--intrinsics-exact", action="store_true",
+                        help="declare the intrinsics exact (otherwise the error bars say they leave them out)")
+
+
+def _declared_std(text):
+    """``NAME=STD`` of ``--intrinsics-std`` -> (name, std); argparse reports a bad one (exit 2)."""
+    name, _, value = text.partition("=")
+    try:
+        std = float(value)
+    except ValueError:
+        std = float("nan")
+    if name not in INTRINSICS or not (math.isfinite(std) and std > 0):
+        raise argparse.ArgumentTypeError(f"expected NAME=STD with NAME in {', '.join(INTRINSICS)} and STD > 0, "
+                                         f"got {text!r}")
+    return name, std
+
+
+def declared_covariance(stds):
+    """[(name, std)] -> (names, diagonal covariance), for ``camera_covariance``; None for None."""
+    if not stds:
+        return None
+    return [n for n, _ in stds], np.diag([v**2 for _, v in stds])
 
 
 def _checked_output(args) -> Path:
@@ -1123,7 +1157,9 @@ def run(args) -> int:
     2 for unusable input or output."""
     out = _checked_output(args)
     result = calibrate_dataset(args.dir, init_center=args.init_center, init_radius=args.init_radius,
-                               seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene)
+                               seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene,
+                               radius_prior=args.radius_prior, camera_covariance=declared_covariance(args.intrinsics_std),
+                               intrinsics_exact=args.intrinsics_exact)
     write_calibration(result, out)
     print(f"calibrate: {result.status}: {result.message}")
     if result.mirror is not None:

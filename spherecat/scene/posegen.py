@@ -97,6 +97,19 @@ STRATIFIED_BATCHES = 4
 MAX_BATCHES = 60
 
 
+#: Default distance range of the boards from their reflection points, in units of the
+#: mirror's radius (reports/calibration/design.md, "Distance in units of r"): the nearest
+#: range that places every seed of every scene in scenes/ (0.8-2 r fails on far_small's
+#: 160 mm board before a 25 mm ball), with std(r) 0.04-0.14 % of r at 0.015 px, 4-14x better
+#: than the old 150-450 mm (3-9 r on the paper's mirror: 0.63 %, corr(r, |c|) 0.9998).
+DEFAULT_DISTANCE_R = (1.2, 3.0)
+
+
+def default_distance(mirror) -> tuple[float, float]:
+    """``DEFAULT_DISTANCE_R`` times the mirror's radius, mm."""
+    return DEFAULT_DISTANCE_R[0] * mirror.radius, DEFAULT_DISTANCE_R[1] * mirror.radius
+
+
 class PoseGenerationError(ValueError):
     """No pose meeting every constraint was found for a view within the attempt budget."""
 
@@ -340,7 +353,7 @@ def generate_poses(
     board: Board,
     count: int,
     seed: int,
-    distance: tuple[float, float] = (150.0, 450.0),
+    distance: tuple[float, float] | None = None,
     max_tilt_deg: float = 45.0,
     *,
     max_radial: float = 0.8,
@@ -348,7 +361,8 @@ def generate_poses(
 ) -> list[Pose]:
     """``count`` seeded board poses around the mirror that meet every constraint.
 
-    ``distance`` (mm) bounds the distance from the board centre to its reflection point,
+    ``distance`` (mm) bounds the distance from the board centre to its reflection point
+    (default :func:`default_distance`, 1.2-3 mirror radii),
     ``max_tilt_deg`` the tilt of the board normal away from the reflected ray. See the
     module docstring for the method and the constraints. Deterministic in ``seed``.
     Raises ValueError for bad arguments and PoseGenerationError when a view cannot be
@@ -356,7 +370,7 @@ def generate_poses(
     """
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"count: must be an integer >= 1, got {count!r}")
-    near, far = (float(d) for d in distance)
+    near, far = (float(d) for d in (default_distance(rig.mirror) if distance is None else distance))
     if not (0 < near <= far and math.isfinite(far)):
         raise ValueError(f"distance: expected (near, far) with 0 < near <= far, got {distance!r}")
     if not 0 <= max_tilt_deg < 90:

@@ -55,6 +55,9 @@ are part of the schema; each says why it is where it is::
     center                           # [x, y, z], camera frame; |center| > radius, z > 0,
                                      #   |center| <= 1e5 (100 m)
     radius                           # in [0.1, 1e4] mm
+    radius_prior                     # (none) [R, SIGMA] mm: what the calibration may assume
+                                     #   of the radius (a datasheet's 50 +- 0.1), a Gaussian
+                                     #   prior; R in [0.1, 1e4], 0 < SIGMA <= R
     [board]
     cols, rows                       # int in [2, 100], inner corners along board x and y
                                      #   (the largest printed targets have about 30)
@@ -64,8 +67,9 @@ are part of the schema; each says why it is where it is::
     count                            # (15) int in [1, 1000]; must match the explicit poses
                                      #   if both (the paper uses 15; pose generation and
                                      #   calibration grow with it)
-    distance                         # ([150.0, 450.0]) board centre to its reflection point,
-                                     #   0 < near <= far <= 1e5 mm
+    distance                         # ([1.2 r, 3 r], r the mirror's radius: 60-150 for 50 mm)
+                                     #   board centre to its reflection point, mm,
+                                     #   0 < near <= far <= 1e5 (reports/calibration/design.md)
     max_tilt_deg                     # (45.0) in [0, 80]
     [[views.pose]]                   # optional explicit poses: rvec, tvec (3 numbers each),
                                      #   at most 1000 (as count)
@@ -107,7 +111,7 @@ from spherecat.model.project import Status
 from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.model.poses import Pose
-from spherecat.scene.posegen import PoseGenerationError, board_blocks_reflection, generate_poses
+from spherecat.scene.posegen import PoseGenerationError, board_blocks_reflection, default_distance, generate_poses
 
 
 class SceneError(ValueError):
@@ -183,6 +187,7 @@ class Scene:
     sensor: SensorSettings = field(default_factory=SensorSettings)
     views: ViewSettings = field(default_factory=ViewSettings)
     source: str = "<dict>"
+    radius_prior: tuple[float, float] | None = None
 
     @property
     def rig(self) -> Rig:
@@ -197,7 +202,7 @@ _KEYS: dict[str, tuple[str, ...]] = {
         "model", "bits", "exposure", "full_well", "shot_noise", "read_noise", "gain",
         "black_level", "blur_sigma",
     ),
-    "mirror": ("center", "radius"),
+    "mirror": ("center", "radius", "radius_prior"),
     "board": ("cols", "rows", "square", "border"),
     "views": ("count", "distance", "max_tilt_deg", "pose"),
     "views.pose": ("rvec", "tvec"),
@@ -438,14 +443,15 @@ def _build(data: dict, source: str, path: Path | None) -> Scene:
     cam_t = top.table("camera", "camera")
     camera = _camera(cam_t)
     sensor = _sensor(cam_t.table("sensor", "camera.sensor"), camera)
-    mirror = _mirror(top.table("mirror", "mirror"))
+    mirror_t = top.table("mirror", "mirror")
+    mirror = _mirror(mirror_t)
     board = _board(top.table("board", "board"))
     views_t = top.table("views", "views")
     render = _render(top.table("render", "render"), camera)
     _check_memory(camera, board, render, top)
     views, poses = _views(views_t, Rig(camera, mirror), board, seed)
     return Scene(name=name, seed=seed, path=path, camera=camera, mirror=mirror, board=board, poses=poses,
-                 render=render, sensor=sensor, views=views, source=source)
+                 render=render, sensor=sensor, views=views, source=source, radius_prior=_radius_prior(mirror_t))
 
 
 def _camera(t: _Table) -> Camera:
@@ -485,6 +491,17 @@ def _mirror(t: _Table) -> SphericalMirror:
         raise t.error(None, str(exc)) from None
 
 
+def _radius_prior(t: _Table) -> tuple[float, float] | None:
+    """``mirror.radius_prior`` as (R, SIGMA) mm, or None when absent."""
+    if "radius_prior" not in t.data:
+        return None
+    r, sigma = t.vector("radius_prior", 2, bound=1e4, why="R is a radius in [0.1, 1e4] mm")
+    if not 0.1 <= r <= 1e4 or not 0 < sigma <= r:
+        raise t.error("radius_prior", f"expected [R, SIGMA] with R in [0.1, 1e4] mm and 0 < SIGMA <= R, "
+                                      f"got [{r:g}, {sigma:g}]")
+    return r, sigma
+
+
 def _board(t: _Table) -> Board:
     corners = "the largest printed targets have about 30"
     return Board(
@@ -498,7 +515,7 @@ def _board(t: _Table) -> Board:
 def _views(t: _Table, rig: Rig, board: Board, seed: int) -> tuple[ViewSettings, tuple[Pose, ...]]:
     many = "pose generation, rendering and calibration grow with the number of views"
     count = t.integer("count", low=1, high=MAX_VIEWS, why=many) if "count" in t.data else None
-    distance = t.vector("distance", 2, [150.0, 450.0], bound=MAX_DISTANCE_MM, why="100 m")
+    distance = t.vector("distance", 2, list(default_distance(rig.mirror)), bound=MAX_DISTANCE_MM, why="100 m")
     if distance[0] <= 0 or distance[1] < distance[0]:
         raise t.error("distance", f"expected [near, far] with 0 < near <= far, got {list(distance)}")
     max_tilt = t.number("max_tilt_deg", 45.0, low=0.0, high=80.0)
