@@ -66,10 +66,45 @@ Outliers
     Gaussian: on the paper scene's renders the rule rejects the 2 worst of 720 corners
     (detection errors 0.102 and 0.078 px against a mean of 0.019 px).
 Uncertainty
-    ``cov = s^2 (J^T J)^-1`` at the optimum with ``s^2 = 2 cost / (m - n)`` (m residuals,
-    n unknowns); the std of every unknown; corr(r, |c|) and the std of derived
-    quantities (``|c|``, the vertex distance ``|c| - r``, the angular radius
-    ``asin(r / |c|)``) by the delta method.
+    ``cov = s^2 (J^T J + P)^-1`` at the optimum with ``s^2 = 2 cost / (m - n)`` (m corner
+    residuals, n unknowns) and P the priors' information scaled by s^2; the std of every
+    unknown; corr(r, |c|) and the std of derived quantities (``|c|``, the vertex distance
+    ``|c| - r``, the angular radius ``asin(r / |c|)``) by the delta method. Its sources are
+    listed in ``covariance_sources``.
+The intrinsics' uncertainty (issue 12 item 1)
+    With ``camera_covariance`` (a camera.json from ``spherecat intrinsics``, or declared),
+    the intrinsics held fixed are propagated to first order at the optimum:
+    ``cov += A Sigma_K A^T`` with ``A = d(mirror, poses)/dK = -(J^T J + P)^-1 J^T J_K``
+    (J_K the analytic Jacobian of the residuals in the intrinsics). Chosen over a joint
+    fit with a prior because the two-step chain's intrinsics come from other images
+    (direct views), independent of these corners: propagation is then exactly the
+    linearised covariance, it leaves the optimum (and every existing metric) unchanged,
+    and it adds no unknowns that corners seen through the mirror barely determine (fx
+    trades with cz at corr 0.99 on the quick scene). Measured: paper scene, fx 0.5 % off,
+    0.015 px: the mirror was 5-13 sigma off; with a declared 0.5 % std the errors are
+    0.95-1.0 sigma. Intrinsics that are also refined get their covariance as a prior
+    residual instead (the data then refine them; their cross-covariance with the fixed
+    ones is dropped). Without a covariance the intrinsics are exact only if the caller
+    says so (``intrinsics_exact``); otherwise ``intrinsics_uncertainty`` is "left out"
+    and the message says that the error bars leave them out.
+Priors (issue 12 item 4)
+    ``radius_prior = (R, SIGMA)`` adds the residual ``s0 (r - R) / SIGMA`` (px), and a
+    covariance of refined intrinsics adds ``s0 L^-1 (k - k0)``: with the pixel noise s0
+    they weigh as their sigma says. The stages and the outlier test weigh them with
+    :data:`PRIOR_START_PX`; one last fit re-weighs them with the robust noise estimate.
+Identifiability (issue 12 item 2)
+    After every fit, each global unknown's std (of the fit's own covariance, before the
+    intrinsics' propagation: it judges what these data determine) is divided by its scale
+    (:func:`_scales`: |c| for the centre, r, fx for pixel intrinsics, the coefficient that
+    moves the image corner by its radius for distortion terms). Above
+    :data:`REL_STD_MAX` the status is ``ill_conditioned`` (not a success), and the message
+    names the worst unknown and its most correlated partner ("mirror cz and camera fx:
+    corr 0.99"). The column-equilibrated Jacobian's condition number is reported too.
+Degeneracy (issue 12 item 3)
+    corr(r, |c|) > :data:`DEGENERATE_CORR` or std(r) > :data:`DEGENERATE_RADIUS_REL_STD` r
+    (of the reported covariance, the intrinsics' share included) adds a warning (``warnings`` and the message) saying what helps: nearer boards, more
+    tilt, or a radius prior. The paper scene's 40-100 mm boards give corr 0.993; the old
+    default 150-450 mm gives 0.9998 (reports/calibration/design.md).
 Failures
     A status, never a traceback: see :data:`STATUSES`. Views without usable corners, or
     whose initial pose fails, are skipped and listed with the reason.
@@ -970,7 +1005,7 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
     else:
         status, message = "converged", f"least_squares: {sol.message}"
     notes = [note] if note else []
-    warnings = _degeneracy_warnings(x, fit_cov)
+    warnings = _degeneracy_warnings(x, cov)
     notes += [f"warning: {w}" for w in warnings]
     uncertainty = _intrinsics_uncertainty(problem.priors, common["intrinsics_exact"])
     if uncertainty == "left out":

@@ -100,8 +100,8 @@ MAX_BATCHES = 60
 #: Default distance range of the boards from their reflection points, in units of the
 #: mirror's radius (reports/calibration/design.md, "Distance in units of r"): the nearest
 #: range that places every seed of every scene in scenes/ (0.8-2 r fails on far_small's
-#: 160 mm board before a 25 mm ball), with std(r) 0.04-0.14 % of r at 0.015 px, 4-14x better
-#: than the old 150-450 mm (3-9 r on the paper's mirror: 0.63 %, corr(r, |c|) 0.9998).
+#: 160 mm board before a 25 mm ball), with std(r) 0.04-0.14 % of r at 0.015 px, 4-15x better
+#: than 3-9 r (the old 150-450 mm on the paper's mirror: 0.63 %, corr(r, |c|) 0.9998).
 DEFAULT_DISTANCE_R = (1.2, 3.0)
 
 
