@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import spherecat as sc
+from numdiff import central_difference
 from spherecat.calib import calibrate as cal
 from spherecat.render.synthetic import synthetic_observations
 from spherecat.scene.posegen import generate_poses
@@ -196,3 +197,36 @@ def test_scene_radius_prior_and_cli_options():
     assert names == ["fx", "cy"] and np.allclose(np.diag(cov), [17.2**2, 1.0])
     with pytest.raises(SystemExit):
         parser.parse_args(["d", "--intrinsics-std", "fz=1"])
+
+
+def test_refined_intrinsics_with_a_covariance_get_it_as_a_prior():
+    """fx 0.2 % off, refined, declared with a 0.2 % std: the prior residual makes the quick
+    scene's undetermined refinement determined, and fx and the mirror land within 3 sigma."""
+    quick = scene("quick")
+    fx = quick.camera.intrinsics[0]
+    intr = quick.camera.intrinsics.copy()
+    intr[0] *= 1.002
+    obs = synthetic_observations(quick.rig, quick.board, quick.poses, NOISE_PX, seed=2)
+    cov = np.diag([(0.002 * fx) ** 2, (0.002 * fx) ** 2])
+    res = fit(quick, obs, intr, seed=2, poses=quick.poses, refine_intrinsics=("fx", "fy"),
+              camera_covariance=(["fx", "fy"], cov))
+    assert res.status == "converged", res.message
+    assert res.covariance_sources == ("detection noise", "intrinsics prior")
+    assert abs(res.intrinsics[0] - fx) < 3 * res.intrinsics_std[0] < 3 * 0.002 * fx
+    assert np.abs(normalised_errors(res, quick.mirror)).max() < 3
+
+
+def test_prior_rows_in_the_residuals_jacobian_and_sparsity():
+    """The prior's row is in the residuals, in the analytic Jacobian (against central
+    differences of the residuals) and in the sparsity pattern of the finite-difference runs."""
+    quick = scene("quick")
+    obs = synthetic_observations(quick.rig, quick.board, quick.poses)
+    views = cal.check_observations(quick.board, obs)
+    plain = cal.CalibrationProblem(quick.rig, quick.board, views)
+    prior = cal.CalibrationProblem(quick.rig, quick.board, views, priors=cal.Priors(radius=(49.0, 0.1)))
+    assert prior.sparsity.shape == (plain.shape[0] + 1, plain.shape[1]) and plain.sparsity.shape == plain.shape
+    x = plain.pack(quick.mirror.params, quick.poses)
+    assert prior.fun(x)[-1] == pytest.approx(cal.PRIOR_START_PX * (50.0 - 49.0) / 0.1)
+    numeric = central_difference(prior.fun, x, 1e-6)
+    np.testing.assert_allclose(prior.jac(x).toarray(), numeric, atol=1e-5 * np.abs(numeric).max())
+    assert not ((np.abs(numeric) > 1e-9) & (prior.sparsity.toarray() == 0)).any()
