@@ -5,7 +5,8 @@ reports/calibration/accuracy.md), against the truth. No rendering.
 ``intrinsics``: scenes/quick.toml, N draws of the intrinsics from a declared covariance
 (fx, fy 0.2 % std, correlated 0.9; cx, cy 1 px), each fitted with that covariance: the rms of
 the normalised mirror errors (error / std) per parameter, expected 1.
-``prior``: the radius prior (R = the true radius, SIGMA = 0.1 mm) on scenes/far_small.toml and on
+``prior``: a radius prior (SIGMA = 0.1 mm, R drawn from N(true radius, SIGMA^2) per fit, as a
+datasheet's value would be) on scenes/far_small.toml and on
 the paper scene with far boards (150-450 mm, seed 7, max tilt 45, the old default): std(r),
 std(cz) and the rms of the normalised errors with and without the prior.
 
@@ -15,6 +16,7 @@ std(cz) and the rms of the normalised errors with and without the prior.
 
 from __future__ import annotations
 
+import collections
 import sys
 from pathlib import Path
 
@@ -56,7 +58,7 @@ def intrinsics_case(n):
         res = fit(scene, scene.poses, obs, intr, k, camera_covariance=(["fx", "fy", "cx", "cy"], cov))
         status.append(res.status)
         z.append(normalised(res, scene.mirror)[1])
-    print(f"quick, {n} draws, statuses {sorted(set(status))}")
+    print(f"quick, {n} draws, statuses {dict(collections.Counter(status))}")
     print("rms of error/std (cx, cy, cz, r), intrinsics included:", np.sqrt(np.mean(np.square(z), 0)).round(3))
 
 
@@ -65,16 +67,17 @@ def prior_case(n):
     far = generate_poses(paper.rig, paper.board, 15, 7, distance=(150.0, 450.0), max_tilt_deg=45.0)
     small = load_scene(SCENES / "far_small.toml")
     for name, scene, poses in (("paper, boards 150-450 mm", paper, far), ("far_small", small, small.poses)):
-        for prior in (None, (scene.mirror.radius, 0.1)):
-            rows = []
+        for sigma in (None, 0.1):
+            rows, rng = [], np.random.default_rng(7)
             for k in range(n):
                 obs = synthetic_observations(scene.rig, scene.board, poses, NOISE_PX, seed=300 + k)
+                prior = None if sigma is None else (scene.mirror.radius + sigma * rng.normal(), sigma)
                 res = fit(scene, poses, obs, scene.camera.intrinsics, k, radius_prior=prior)
                 err, z = normalised(res, scene.mirror)
                 rows.append(np.r_[res.std.radius, res.std.center[2], err[3], err[2], z,
                                   res.correlation_radius_center_distance])
             a = np.array(rows)
-            print(f"| {name} | {'none' if prior is None else f'{prior[0]:g} +- {prior[1]:g}'} | "
+            print(f"| {name} | {'none' if sigma is None else f'N(r, {sigma:g}^2) +- {sigma:g}'} | "
                   f"{np.median(a[:, 0]):.3g} | {np.median(a[:, 1]):.3g} | {np.sqrt(np.mean(a[:, 2] ** 2)):.3g} | "
                   f"{np.sqrt(np.mean(a[:, 3] ** 2)):.3g} | "
                   f"{', '.join(f'{v:.2f}' for v in np.sqrt(np.mean(a[:, 4:8] ** 2, 0)))} | {np.median(a[:, 8]):.5f} |",
