@@ -579,7 +579,7 @@ def _intrinsics_covariance(camera_covariance, camera, exact):
                          f"({len(names)}, {len(names)}) matrix, got shape {cov.shape}")
     keep = np.flatnonzero(np.diag(cov) != 0)
     cov = cov[np.ix_(keep, keep)]
-    if np.linalg.eigvalsh(cov).min(initial=1.0) <= 0 if cov.size else False:
+    if cov.size and np.linalg.eigvalsh(cov).min() <= 0:
         raise ValueError("camera_covariance: covariance: not positive definite")
     idx = np.array([INTRINSICS.index(names[k]) for k in keep], dtype=int)
     return (idx, camera.intrinsics[idx], cov) if idx.size else None
