@@ -132,6 +132,10 @@ def calibration_dict(result) -> dict:
         "initial_mirror": None if result.initial_mirror is None else
         {"center": result.initial_mirror.center, "radius": result.initial_mirror.radius},
         "jacobian": result.jacobian, "tr_solver": result.tr_solver,
+        "intrinsics_uncertainty": result.intrinsics_uncertainty,
+        "covariance_sources": list(result.covariance_sources), "warnings": list(result.warnings),
+        "identifiability": result.identifiability,
+        "radius_prior": None if result.radius_prior is None else list(result.radius_prior),
     }
     if refined:
         doc["intrinsics"] = {"names": list(RATIONAL_INTRINSICS[:len(result.intrinsics)]), "values": result.intrinsics,
