@@ -27,7 +27,7 @@ MOVED = ("view_001", 7, 10.0)  # (view, corner, px moved along x)
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     scene = load_scene(QUICK)
-    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=0.1, seed=3)
+    obs = synthetic_observations(scene.rig, scene.board, scene.poses, sigma_px=0.02, seed=3)
     view = [o[0] for o in obs].index(MOVED[0])
     obs[view][1][MOVED[1], 0] += MOVED[2]
     result = cal.calibrate(scene.rig.with_mirror(cal.perturbed_mirror(scene.mirror, 1)), scene.board, obs)

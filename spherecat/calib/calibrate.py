@@ -561,7 +561,7 @@ def _radius_prior(radius_prior):
 
 
 def _intrinsics_covariance(camera_covariance, camera, exact):
-    """(indices into INTRINSICS (k,), the camera's values (k,), covariance (k, k)), or None.
+    """(indices into the camera's ``intrinsic_names`` (k,), its values (k,), covariance (k, k)), or None.
 
     ``camera_covariance``: an object with ``names``/``covariance`` or a pair (names, cov).
     Intrinsics with zero variance (OpenCV's "not estimated") are left out as exact.
@@ -574,10 +574,10 @@ def _intrinsics_covariance(camera_covariance, camera, exact):
         if hasattr(camera_covariance, "covariance") else camera_covariance
     if cov is None:
         return None
-    names = list(names)
-    bad = [n for n in names if n not in INTRINSICS]
+    names, known = list(names), camera.intrinsic_names
+    bad = [n for n in names if n not in known]
     if bad or len(set(names)) != len(names):
-        raise ValueError(f"camera_covariance: names: expected distinct names from {INTRINSICS}, got {names}")
+        raise ValueError(f"camera_covariance: names: expected distinct names from {known}, got {names}")
     cov = np.array(cov, dtype=np.float64)
     if cov.shape != (len(names), len(names)) or not np.isfinite(cov).all() or not np.allclose(cov, cov.T):
         raise ValueError(f"camera_covariance: covariance: expected a finite symmetric "
@@ -586,7 +586,7 @@ def _intrinsics_covariance(camera_covariance, camera, exact):
     cov = cov[np.ix_(keep, keep)]
     if cov.size and np.linalg.eigvalsh(cov).min() <= 0:
         raise ValueError("camera_covariance: covariance: not positive definite")
-    idx = np.array([INTRINSICS.index(names[k]) for k in keep], dtype=int)
+    idx = np.array([known.index(names[k]) for k in keep], dtype=int)
     return (idx, camera.intrinsics[idx], cov) if idx.size else None
 
 
@@ -628,10 +628,11 @@ def _scales(x, problem):
     cam = problem.rig0.camera
     fx, fy, cx, cy = cam.intrinsics[:4]
     rho = math.hypot(max(cx, cam.size[0] - 1 - cx) / fx, max(cy, cam.size[1] - 1 - cy) / fy)
-    per_term = {"k1": rho**-2, "k2": rho**-4, "k3": rho**-6, "p1": 1 / (3 * rho), "p2": 1 / (3 * rho)}
+    per_term = {"k1": rho**-2, "k2": rho**-4, "k3": rho**-6, "p1": 1 / (3 * rho), "p2": 1 / (3 * rho),
+                "k4": rho**-2, "k5": rho**-4, "k6": rho**-6}
     tvec = x[4:4 + 6 * problem.n_views].reshape(-1, 6)[:, 3:]
     poses = np.c_[np.ones((problem.n_views, 3)), np.repeat(np.linalg.norm(tvec, axis=1)[:, None], 3, axis=1)]
-    intr = [per_term.get(INTRINSICS[i], fx) for i in problem.intr_idx]
+    intr = [per_term.get(cam.intrinsic_names[i], fx) for i in problem.intr_idx]
     return np.r_[np.full(3, np.linalg.norm(x[:3])), x[3], poses.ravel(), intr]
 
 
