@@ -21,6 +21,7 @@ import sys
 # command -> (module, one-line help), in the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("spherecat.render.render", "render a scene's views with Mitsuba: PNG, EXR, truth.json, contact sheet"),
+    "intrinsics": ("spherecat.calib.intrinsics_cli", "calibrate the camera from direct views of the board: camera.json"),
     "detect": ("spherecat.calib.detect", "find the chessboard corners of every view: DIR/detections.json"),
     "calibrate": ("spherecat.calib.calibrate", "calibrate the mirror and the board poses from DIR/detections.json"),
     "validate": ("spherecat.verify.cli", "run the whole chain on a scene, report, and check the thresholds"),
@@ -59,6 +60,17 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
     return value
+
+
+def board_spec(text: str):
+    """argparse type: a :class:`spherecat.scene.board.Board` from ``COLSxROWSxSQUARE[+BORDER]``
+    (:meth:`~spherecat.scene.board.Board.parse`, the one definition of the syntax)."""
+    from spherecat.scene.board import Board
+
+    try:
+        return Board.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,13 +50,48 @@ def _fibonacci(n: int) -> np.ndarray:
 def board_colour(rig, board, pose, pixels, *, dark=0.1, light=0.9, background=0.6, back=0.3):
     """Scene colour seen along the rays of sub-pixel positions ``pixels`` (..., 2)."""
     rays = rig.backproject(pixels)
+    return ray_colour(board, pose, rays.origin, rays.direction, rays.valid,
+                      dark=dark, light=light, background=background, back=back)
+
+
+class DirectView:
+    """The camera alone, no mirror: rays from the pinhole through each pixel, undistorted
+    by OpenCV (cv2.undistortPoints iterated to 1e-14), independently of spherecat's model.
+    ``project`` and ``backproject`` are what :func:`render_view` needs of a rig."""
+
+    def __init__(self, K, dist, size):
+        self.K, self.dist = np.asarray(K, dtype=np.float64), np.asarray(dist, dtype=np.float64)
+        self.size = tuple(size)
+        self.camera = self
+
+    def project(self, points):
+        import cv2
+        from types import SimpleNamespace
+
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        px = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
+        return SimpleNamespace(pixels=np.where(pts[:, 2:] > 0, px, np.nan))
+
+    def backproject(self, pixels):
+        import cv2
+        from types import SimpleNamespace
+
+        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        xy = cv2.undistortPoints(px, self.K, self.dist, None, None, None, criteria).reshape(-1, 2)
+        d = np.c_[xy, np.ones(len(xy))]
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return SimpleNamespace(origin=np.zeros_like(d), direction=d, valid=np.ones(len(d), dtype=bool))
+
+
+def ray_colour(board, pose, o, d, valid, *, dark=0.1, light=0.9, background=0.6, back=0.3):
+    """Scene colour seen along rays (origin ``o``, direction ``d``, (..., 3); ``valid`` (...))."""
     R, t = pose.R, np.asarray(pose.tvec, dtype=np.float64)
     normal = R[:, 2]
-    o, d = rays.origin, rays.direction
     denom = d @ normal
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = ((t - o) @ normal) / denom
-    hit = rays.valid & np.isfinite(lam) & (lam > 0)
+    hit = valid & np.isfinite(lam) & (lam > 0)
     p_board = np.einsum("...a,ab->...b", o + lam[..., None] * d - t, R)
     s = board.square
     x, y = p_board[..., 0], p_board[..., 1]
@@ -65,7 +100,7 @@ def board_colour(rig, board, pose, pixels, *, dark=0.1, light=0.9, background=0.
     a, b = np.floor(x / s), np.floor(y / s)
     checker = (a >= -1) & (a <= board.cols - 1) & (b >= -1) & (b <= board.rows - 1)
     is_dark = checker & board.is_dark(a, b)
-    front = denom > 0  # the printed -z face looks at the incoming ray
+    front = denom > 0  # the printed -z face looks at the incoming ray (R[:, 2] points along it)
     colour = np.where(is_dark, dark, light)
     colour = np.where(front, colour, back)
     return np.where(on_board, colour, background)

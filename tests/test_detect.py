@@ -259,7 +259,7 @@ def test_misplaced_corner_is_recovered(paper, paper_views, monkeypatch):
     sb_grid = true_px.reshape(board.rows, board.cols, 2).copy()
     sb_grid += np.random.default_rng(3).normal(0.0, 0.3, sb_grid.shape)
     sb_grid[0, 0] += [7.0, -5.0]
-    monkeypatch.setattr(detect, "_find_sb", lambda img, b: sb_grid.copy())
+    monkeypatch.setattr(detect, "_find_sb", lambda img, b, flip=True: sb_grid.copy())
     det = detect_corners(imaging.to_uint8(image), board, paper.rig)
     assert det.found and det.n_found == board.n
     assert det.flags[0] == CornerFlag.DETECTED | CornerFlag.REFINED | CornerFlag.PREDICTED

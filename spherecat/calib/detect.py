@@ -297,21 +297,22 @@ def _local_contrast(img: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(128.0 + 50.0 * z), 0, 255).astype(np.uint8)
 
 
-def _find_sb(img: np.ndarray, board: Board) -> np.ndarray | None:
+def _find_sb(img: np.ndarray, board: Board, flip: bool = True) -> np.ndarray | None:
     """SB's corners (rows, cols, 2) in the original image's pixels, in SB's order.
 
     img: the grey image. Tries :data:`SB_ATTEMPTS` on its 8-bit copy or its
-    local-contrast version, each horizontally flipped.
+    local-contrast version, each horizontally flipped when ``flip`` (mirror views).
     """
     images = {False: _to_uint8(img)}
     for local, flags in SB_ATTEMPTS:
         if local not in images:
             images[local] = _local_contrast(img)
-        flipped = np.ascontiguousarray(images[local][:, ::-1])
-        ok, corners = cv2.findChessboardCornersSB(flipped, (board.cols, board.rows), flags=flags)
+        seen = np.ascontiguousarray(images[local][:, ::-1]) if flip else images[local]
+        ok, corners = cv2.findChessboardCornersSB(seen, (board.cols, board.rows), flags=flags)
         if ok and corners is not None and corners.shape[0] == board.n:
             px = corners.reshape(board.rows, board.cols, 2).astype(np.float64)
-            px[..., 0] = img.shape[1] - 1 - px[..., 0]
+            if flip:
+                px[..., 0] = img.shape[1] - 1 - px[..., 0]
             return px
     return None
 
@@ -654,29 +655,39 @@ def _recover(img, corners, usable, model, tol, half, field, settings) -> dict[in
     return {int(k): again.points[i] for i, k in enumerate(todo) if keep[i]}
 
 
-def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | None = None) -> BoardDetection:
-    """Find ``board``'s inner corners in ``image`` (see the module docstring).
+@dataclass(frozen=True)
+class _Corners:
+    """Refined corners in SB's order, before the order is resolved (N = board.n).
 
-    image: (H, W) grey or (H, W, 3|4) BGR(A) array, uint8, uint16 or float (any range).
-    board: the board (inner corner counts, square size).
-    rig: the nominal rig (sc.Rig) for the orientation rules and the image-size check;
-        None skips them (the 180-degree turn of 8x6 boards then stays unresolved).
-    settings: :class:`DetectorSettings` (defaults when None).
-    Returns a :class:`BoardDetection`; never raises for what the image shows.
+    img: the grey image as float64; corners: (N, 2) px, NaN where unusable; usable:
+    (N,) bool; flags: (N,) uint8 :class:`CornerFlag` bits; start: (N, 2) SB's estimates.
     """
-    settings = DetectorSettings() if settings is None else settings
+
+    img: np.ndarray
+    corners: np.ndarray
+    usable: np.ndarray
+    flags: np.ndarray
+    start: np.ndarray
+
+
+def _find_corners(image, board: Board, rig, size, settings: DetectorSettings, flip: bool):
+    """Steps 1-4 of the module docstring: a :class:`_Corners`, or a not-found BoardDetection.
+
+    rig: the nominal rig for the grid check's pose model, or None (the pixels
+    themselves are checked). size: the camera's (width, height) to check the image
+    against, or None. flip: find on the horizontally flipped image (mirror views).
+    """
     if not isinstance(board, Board):
         raise ValueError(f"board: expected a spherecat.scene.board.Board, got {type(board).__name__}")
     img = _grey(image)
-    if rig is not None and (img.shape[1], img.shape[0]) != tuple(rig.camera.size):
-        w, h = rig.camera.size
-        return _not_found(board, f"image is {img.shape[1]}x{img.shape[0]} px, the camera's is {w}x{h}")
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        return _not_found(board, f"image is {img.shape[1]}x{img.shape[0]} px, the camera's is {size[0]}x{size[1]}")
     if img.dtype.kind == "f" and not np.isfinite(img).all():
         return _not_found(board, "image has non-finite pixels")
     if not _has_contrast(img):
         return _not_found(board, "image has no contrast")
 
-    grid = _find_sb(img, board)
+    grid = _find_sb(img, board, flip)
     if grid is None:
         return _not_found(board, "no chessboard found (findChessboardCornersSB)")
     spacing = local_spacing(grid)
@@ -710,22 +721,92 @@ def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | N
             corners[k] = point
             usable[k] = True
             flags[k] = CornerFlag.DETECTED | CornerFlag.REFINED | CornerFlag.PREDICTED
+    return _Corners(img, corners, usable, flags, start)
 
-    perm, ordering, reason, estimate = resolve_ordering(img, board, corners, usable, rig, settings)
+
+def _ordered(board: Board, found: _Corners, perm, ordering: str, reason: str, estimate) -> BoardDetection:
+    """The BoardDetection of ``found`` put in board order by ``perm`` (None: not found, ``reason``)."""
     if perm is None:
         return _not_found(board, reason)
-    corners = corners[perm]
+    corners = found.corners[perm]
     return BoardDetection(
         found=True,
         corners_px=corners,
-        flags=flags[perm],
+        flags=found.flags[perm],
         reason="",
         ordering=ordering,
         n_found=int(np.isfinite(corners).all(axis=-1).sum()),
-        initial_px=start[perm],
+        initial_px=found.start[perm],
         pose=None if estimate is None else estimate.pose,
         fit_rms_px=float("nan") if estimate is None else float(estimate.rms_px),
     )
+
+
+def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | None = None) -> BoardDetection:
+    """Find ``board``'s inner corners in ``image``, a view of the board in the mirror
+    (see the module docstring).
+
+    image: (H, W) grey or (H, W, 3|4) BGR(A) array, uint8, uint16 or float (any range).
+    board: the board (inner corner counts, square size).
+    rig: the nominal rig (sc.Rig) for the orientation rules and the image-size check;
+        None skips them (the 180-degree turn of 8x6 boards then stays unresolved).
+    settings: :class:`DetectorSettings` (defaults when None).
+    Returns a :class:`BoardDetection`; never raises for what the image shows.
+    """
+    settings = DetectorSettings() if settings is None else settings
+    found = _find_corners(image, board, rig, None if rig is None else rig.camera.size, settings, flip=True)
+    if isinstance(found, BoardDetection):
+        return found
+    return _ordered(board, found, *resolve_ordering(found.img, board, found.corners, found.usable, rig, settings))
+
+
+def direct_ordering(image: np.ndarray, board: Board, sb_corners: np.ndarray, usable: np.ndarray,
+                    settings: DetectorSettings = DetectorSettings()) -> tuple[np.ndarray | None, str, str]:
+    """Pick the board order of a direct view's corners, given in SB's order (no flip).
+
+    Needs no camera, mirror or truth. Returns (perm, ordering, reason) as
+    :func:`resolve_ordering` does, by the module docstring's rules for direct views:
+    handedness from the image (the printed face looks at the camera), then colour, then
+    the board's y axis down the image.
+    """
+    g = np.where(usable[:, None], sb_corners, np.nan).reshape(board.rows, board.cols, 2)
+    cands = []
+    for name, perm in _symmetries(board):
+        grid = g.reshape(-1, 2)[perm].reshape(board.rows, board.cols, 2)
+        ex = np.nanmean((grid[:, 1:] - grid[:, :-1]).reshape(-1, 2), axis=0)
+        ey = np.nanmean((grid[1:] - grid[:-1]).reshape(-1, 2), axis=0)
+        if ex[0] * ey[1] - ex[1] * ey[0] > 0:  # (u right, v down): the printed face, not its mirror image
+            colour = checker_score(image, board, grid.reshape(-1, 2))
+            cands.append((name, perm, colour, ey[1] / np.hypot(*ey)))
+    rules = ["direct"]
+    if len(cands) > 1 and max((c[2] for c in cands), default=-np.inf) >= settings.colour_min:
+        decided = [c for c in cands if c[2] >= settings.colour_min]
+        if len(decided) < len(cands):
+            cands, rules = decided, rules + ["colour"]
+    if len(cands) > 1:
+        down = [c for c in cands if c[3] > settings.canonical_margin]
+        if len(down) == 1:
+            cands, rules = down, rules + ["canonical"]
+    if len(cands) != 1:
+        detail = ", ".join(f"{c[0]}: y axis {c[3]:+.2f} down the image" for c in cands) or "no candidate"
+        return None, "", f"ambiguous orientation ({detail})"
+    return cands[0][1], "+".join(rules), ""
+
+
+def detect_direct(image, board: Board, size=None, settings: DetectorSettings | None = None) -> BoardDetection:
+    """Find ``board``'s inner corners in a direct view: the board seen by the camera
+    itself, no mirror (the views that calibrate the intrinsics).
+
+    Steps 1-4 of the module docstring without the flip (a direct view keeps the board's
+    handedness) and without a rig (the grid check works on the pixels), then
+    :func:`direct_ordering`. image, board, settings: as :func:`detect_corners`; size: the
+    camera's (width, height) to check the image against, or None. ``pose`` is None.
+    """
+    settings = DetectorSettings() if settings is None else settings
+    found = _find_corners(image, board, None, size, settings, flip=False)
+    if isinstance(found, BoardDetection):
+        return found
+    return _ordered(board, found, *direct_ordering(found.img, board, found.corners, found.usable, settings), None)
 
 
 # --------------------------------------------------------------------------- datasets

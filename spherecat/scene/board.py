@@ -21,6 +21,7 @@ looks at the mirror and R[:, 2] points away from the mirror.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from functools import cached_property
 from typing import ClassVar
@@ -68,6 +69,36 @@ class Board:
             if value < low or (strict and value == low):
                 raise ValueError(f"{name}: must be {'>' if strict else '>='} {low:g}, got {value!r}")
             object.__setattr__(self, name, float(value))
+
+    #: ``COLSxROWSxSQUARE`` with an optional ``+BORDER`` (squares): the one syntax of a
+    #: board on the command line (``8x6x12``, ``8x6x12.5+1.5``).
+    SPEC: ClassVar[re.Pattern] = re.compile(
+        r"(?P<cols>\d+)[xX](?P<rows>\d+)[xX](?P<square>\d+(?:\.\d*)?|\.\d+)(?:\+(?P<border>\d+(?:\.\d*)?|\.\d+))?")
+
+    @classmethod
+    def parse(cls, text: str) -> "Board":
+        """The board written as ``COLSxROWSxSQUARE[+BORDER]``: inner corners along x and y,
+        the square side in mm and, optionally, the white border in squares (default 1).
+
+        ``8x6x12`` is the paper's board (8 x 6 inner corners, 12 mm squares);
+        ``8x6x12+2`` the same with a 2-square quiet zone. Raises ValueError quoting the
+        text when it does not match, or naming the field whose value is out of range.
+        """
+        match = cls.SPEC.fullmatch(str(text).strip())
+        if match is None:
+            raise ValueError(f"board {text!r}: expected COLSxROWSxSQUARE[+BORDER], e.g. 8x6x12 or 8x6x12+1 "
+                             "(inner corners, square side in mm, border in squares)")
+        border = match["border"]
+        try:
+            return cls(int(match["cols"]), int(match["rows"]), float(match["square"]),
+                       1.0 if border is None else float(border))
+        except ValueError as exc:
+            raise ValueError(f"board {text!r}: {exc}") from None
+
+    @property
+    def spec(self) -> str:
+        """This board in :meth:`parse`'s syntax (``8x6x12+1``)."""
+        return f"{self.cols}x{self.rows}x{self.square:g}+{self.border:g}"
 
     @staticmethod
     def is_dark(a, b) -> np.ndarray:
