@@ -73,6 +73,46 @@ def board_spec(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def add_rig_arguments(parser, *, what: str) -> None:
+    """``--camera FILE``, ``--board COLSxROWSxSQUARE[+BORDER]``, ``--init-center X Y Z`` and
+    ``--init-radius R``: the rig of a folder of photos (detect, calibrate). ``what`` says
+    what the initial mirror is for in that command's help."""
+    parser.add_argument("--camera", metavar="FILE", default=None,
+                        help="camera file: spherecat's camera.json or OpenCV's FileStorage YAML/XML/JSON "
+                        "(camera_matrix, distortion_coefficients, image_width, image_height); replaces the "
+                        "truth's or the scene's camera")
+    parser.add_argument("--board", type=board_spec, metavar="COLSxROWSxSQUARE[+BORDER]", default=None,
+                        help="the board: inner corners, square side in mm, optionally the white border in "
+                        "squares (8x6x12, 8x6x12+1); required for a folder of photos")
+    parser.add_argument("--init-center", nargs=3, type=float, metavar=("X", "Y", "Z"), default=None,
+                        help=f"initial mirror centre, mm, camera frame ({what})")
+    parser.add_argument("--init-radius", type=float, metavar="R", default=None,
+                        help=f"initial mirror radius, mm ({what})")
+
+
+def camera_argument(args):
+    """The Camera of ``--camera FILE`` (:func:`spherecat.io.camerafile.load_camera`), or None.
+    ValueError ``FILE: field: problem`` for a file that cannot be used."""
+    from spherecat.io.camerafile import load_camera
+
+    return None if args.camera is None else load_camera(args.camera).camera
+
+
+def mirror_argument(args):
+    """The SphericalMirror of ``--init-center`` and ``--init-radius``, or None without them.
+    ValueError naming the options: only one of them, or a mirror the model refuses."""
+    from spherecat.model.mirror import SphericalMirror
+
+    if (args.init_center is None) != (args.init_radius is None):
+        raise ValueError("--init-center, --init-radius: give both (the initial mirror) or neither")
+    if args.init_center is None:
+        return None
+    try:
+        return SphericalMirror(args.init_center, args.init_radius)
+    except ValueError as exc:
+        raise ValueError(f"--init-center, --init-radius: {exc}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     chosen = argv[0] if argv and argv[0] in COMMANDS else None

@@ -93,7 +93,7 @@ from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
 import spherecat as sc
-from spherecat.cli import command, non_negative_int
+from spherecat.cli import add_rig_arguments, camera_argument, command, non_negative_int
 from spherecat.io import atomic
 from spherecat.io.outputs import output_file
 from spherecat.model.camera import INTRINSICS
@@ -775,34 +775,40 @@ def _finish(problem, sol, board, started, n_given, skipped, lo_m, hi_m, intr_idx
 # ------------------------------------------------------------------------ data sets, I/O
 
 
-def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, refine_intrinsics=False, scene=None,
-                      **kwargs) -> CalibrationResult:
-    """Calibrate a detected set: ``DIR/detections.json`` with ``DIR/truth.json`` (or ``scene``).
+def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, refine_intrinsics=False, scene=None, *,
+                      camera=None, board=None, center_box=None, radius_range=None, **kwargs) -> CalibrationResult:
+    """Calibrate a detected set: ``DIR/detections.json`` with ``DIR/truth.json``, a scene
+    file ``scene``, or, for a folder of photos, neither.
 
-    The camera and board come from truth.json, or from the scene file ``scene`` for a
-    folder of real images. The start: ``init_center`` (3,) / ``init_radius`` where given;
-    otherwise the nominal mirror's centre (radius) perturbed as :func:`perturbed_mirror`
-    does with ``seed`` (both draws are made either way, so one flag does not change the
-    other's start). Views whose board was not found are skipped with the detector's
-    reason. kwargs go to :func:`calibrate`. Unreadable files raise ValueError naming them.
+    camera, board: a Camera (e.g. from a ``--camera`` file) and Board that replace the
+        truth's or the scene's (:func:`spherecat.calib.detect.nominal`). A folder of
+        photos needs the camera; its board defaults to detections.json's.
+    The start. With truth or a scene: ``init_center`` (3,) / ``init_radius`` where
+    given, otherwise the nominal mirror's centre (radius) perturbed as
+    :func:`perturbed_mirror` does with ``seed`` (both draws are made either way, so one
+    flag does not change the other's start). Without: exactly ``init_center`` and
+    ``init_radius``, both required (there is no nominal mirror to perturb).
+    center_box, radius_range: the bounds (:func:`dataset_bounds`). Views whose board
+    was not found are skipped with the detector's reason. kwargs go to
+    :func:`calibrate`. Unreadable files and missing inputs raise ValueError naming them.
     """
-    from spherecat.calib.detect import load_detections
-    from spherecat.render.truth import load_truth
+    from spherecat.calib.detect import load_detections, nominal
+    from spherecat.render.truth import TRUTH_FILE, load_truth
 
     directory = Path(directory)
-    if scene is not None:
-        from spherecat.scene.scenefile import load_scene
-
-        s = load_scene(scene)
-        camera, nominal, board = s.camera, s.mirror, s.board
-    else:
-        truth = load_truth(directory)
-        camera, nominal, board = truth.camera, truth.mirror, truth.board
+    truth = load_truth(directory) if scene is None and (directory / TRUTH_FILE).is_file() else None
     det = load_detections(directory)
-    if (det.board.cols, det.board.rows, det.board.square) != (board.cols, board.rows, board.square):
+    photos = truth is None and scene is None
+    known = nominal(directory, truth, scene, camera, det.board if photos and board is None else board)
+    if known.camera is None:
+        raise ValueError(f"{directory}: no {TRUTH_FILE}; for a folder of photos give the camera (--camera FILE)")
+    if (det.board.cols, det.board.rows, det.board.square) != (known.board.cols, known.board.rows, known.board.square):
         raise ValueError(f"{det.path}: board: {det.board.cols}x{det.board.rows} ({det.board.square} mm) does not match "
-                         f"the camera's source ({board.cols}x{board.rows}, {board.square} mm)")
-    start = perturbed_mirror(nominal, seed)
+                         f"the camera's source ({known.board.cols}x{known.board.rows}, {known.board.square} mm)")
+    if photos and (init_center is None or init_radius is None):
+        raise ValueError(f"{directory}: no {TRUTH_FILE}: the start is what you give; --init-center X Y Z and "
+                         "--init-radius R are both required")
+    start = None if photos else perturbed_mirror(known.mirror, seed)
     center = start.center if init_center is None else np.asarray(init_center, dtype=np.float64)
     radius = start.radius if init_radius is None else float(init_radius)
     try:
@@ -811,8 +817,47 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
         raise ValueError(f"init_center, init_radius: {exc}") from None
     skipped = [(v.id, f"board not found: {v.reason}") for v in det.views if not v.found]
     observations = [(v.id, v.corners_px, np.isfinite(v.corners_px).all(axis=-1)) for v in det.views if v.found]
-    return calibrate(sc.Rig(camera, mirror0), board, observations, refine_intrinsics=refine_intrinsics,
-                     skipped=skipped, **kwargs)
+    bounds = dataset_bounds(mirror0, center_box, radius_range)
+    return calibrate(sc.Rig(known.camera, mirror0), known.board, observations, refine_intrinsics=refine_intrinsics,
+                     skipped=skipped, bounds=bounds, **kwargs)
+
+
+def dataset_bounds(mirror0, center_box=None, radius_range=None):
+    """(lower (4,), upper (4,)) on (cx, cy, cz, r) for the start ``mirror0``: the defaults of
+    :func:`mirror_bounds` with the centre box's half-width ``center_box`` (mm) and the
+    radius range ``radius_range`` (lo, hi) (mm) where given. ValueError naming the
+    option when a bound is not a finite number or excludes the start."""
+    lo, hi = mirror_bounds(mirror0)
+    if center_box is not None:
+        if not (np.isfinite(center_box) and center_box > 0):
+            raise ValueError(f"--center-box: expected a half-width > 0 mm, got {center_box!r}")
+        lo[:3], hi[:3] = mirror0.center - center_box, mirror0.center + center_box
+    if radius_range is not None:
+        r_lo, r_hi = radius_range
+        if not (np.isfinite([r_lo, r_hi]).all() and 0 < r_lo <= mirror0.radius <= r_hi):
+            raise ValueError(f"--radius-range: expected 0 < LO <= the initial radius {mirror0.radius:g} <= HI mm, "
+                             f"got {r_lo!r} {r_hi!r}")
+        lo[3], hi[3] = r_lo, r_hi
+    try:
+        return mirror_bounds(mirror0, (lo, hi))
+    except ValueError as exc:
+        raise ValueError(f"--center-box, --radius-range: {exc}") from None
+
+
+def bound_messages(result: CalibrationResult, lower, upper) -> list[str]:
+    """One line per mirror parameter of ``result`` that ended on its bound: its name, value,
+    which bound and the bound's value, and the option that sets it."""
+    if result.mirror is None:
+        return []
+    lines = []
+    for i, name in enumerate(("cx", "cy", "cz", "r")):
+        value = result.mirror.params[i]
+        tol = 1e-9 * (1.0 + abs(value))
+        for side, bound in (("lower", lower[i]), ("upper", upper[i])):
+            if abs(value - bound) < tol:
+                option = "--radius-range LO HI" if name == "r" else "--center-box MM around the start"
+                lines.append(f"{name} = {value:.6g} mm ended on its {side} bound {bound:.6g} mm (set by {option})")
+    return lines
 
 
 def calibration_dict(result: CalibrationResult) -> dict:
@@ -856,11 +901,14 @@ def write_calibration(result: CalibrationResult, path) -> Path:
 
 def add_arguments(parser) -> None:
     """Arguments of ``spherecat calibrate``."""
-    parser.add_argument("dir", metavar="DIR", help="a detected set: DIR/detections.json and DIR/truth.json")
-    parser.add_argument("--init-center", nargs=3, type=float, metavar=("X", "Y", "Z"), default=None,
-                        help="initial mirror centre, mm, camera frame (default: the nominal one, perturbed)")
-    parser.add_argument("--init-radius", type=float, metavar="R", default=None,
-                        help="initial mirror radius, mm (default: the nominal one, perturbed)")
+    parser.add_argument("dir", metavar="DIR", help="a detected set: DIR/detections.json with DIR/truth.json, "
+                        "--scene, or (a folder of photos) --camera and --init-center/--init-radius")
+    add_rig_arguments(parser, what="the start; default with truth or --scene: the nominal one, perturbed; "
+                      "required for a folder of photos, where the start is exactly what you give")
+    parser.add_argument("--center-box", type=float, metavar="MM", default=None,
+                        help="bound: the centre stays within +-MM of the start per axis (default max(25, r0/2))")
+    parser.add_argument("--radius-range", nargs=2, type=float, metavar=("LO", "HI"), default=None,
+                        help="bound: the radius stays in [LO, HI] mm (default [r0/2, 2 r0])")
     parser.add_argument("--out", metavar="FILE", default=None, help=f"output file (default: DIR/{CALIB_FILE})")
     parser.add_argument("--seed", type=non_negative_int, default=0,
                         help="seed of the perturbed nominal start, an integer >= 0 (default 0)")
@@ -872,7 +920,7 @@ def add_arguments(parser) -> None:
 
 def _checked_output(args) -> Path:
     """``--out`` (default DIR/calib.json), checked before the fit: writable, and none of
-    the data set's files (truth.json, detections.json, the images, the scene file)."""
+    the data set's files (truth.json, detections.json, the images, the scene and camera files)."""
     from spherecat.calib.detect import DETECTIONS_FILE, IMAGE_SUFFIXES
     from spherecat.render.truth import TRUTH_FILE
 
@@ -880,7 +928,7 @@ def _checked_output(args) -> Path:
     suffixes = (*IMAGE_SUFFIXES, ".exr")
     images = [p for p in directory.iterdir() if p.suffix.lower() in suffixes] if directory.is_dir() else []
     return output_file(directory / CALIB_FILE if args.out is None else args.out,
-                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, *images])
+                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, args.camera, *images])
 
 
 @command("calibrate")
@@ -888,10 +936,17 @@ def run(args) -> int:
     """``spherecat calibrate DIR``: write calib.json; 0 when converged, 1 for a failed fit,
     2 for unusable input or output."""
     out = _checked_output(args)
+    camera = camera_argument(args)
     result = calibrate_dataset(args.dir, init_center=args.init_center, init_radius=args.init_radius,
-                               seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene)
+                               seed=args.seed, refine_intrinsics=args.refine_intrinsics, scene=args.scene,
+                               camera=camera, board=args.board, center_box=args.center_box,
+                               radius_range=args.radius_range)
     write_calibration(result, out)
     print(f"calibrate: {result.status}: {result.message}")
+    if result.status == "at_bound":
+        for line in bound_messages(result, *dataset_bounds(result.initial_mirror, args.center_box,
+                                                           args.radius_range)):
+            print(f"  {line}")
     if result.mirror is not None:
         c, sc_ = result.mirror.center, result.std.center
         print(f"  centre [{c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}] mm +- [{sc_[0]:.4f}, {sc_[1]:.4f}, {sc_[2]:.4f}]; "

@@ -91,7 +91,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from spherecat.cli import command
+from spherecat.cli import add_rig_arguments, camera_argument, command, mirror_argument
 from spherecat.io import atomic
 from spherecat.io.outputs import output_dir
 from spherecat.scene.board import Board
@@ -855,30 +855,69 @@ class Detections:
         return sum(v.found for v in self.views)
 
 
-def _view_list(directory: Path, scene):
-    """(rig, board, [(id, image name)], source) for a dataset folder."""
-    from spherecat.render.truth import CONTACT_SHEET, TRUTH_FILE, load_truth
+@dataclass(frozen=True)
+class Nominal:
+    """What a detection or calibration knows of the rig before the fit.
 
-    truth_path = directory / TRUTH_FILE
-    truth = load_truth(truth_path) if truth_path.is_file() else None
+    board: the board. camera: the camera, or None (a photo folder without --camera).
+    mirror: the nominal (or initial) mirror, or None. source: where they came from.
+    """
+
+    board: Board
+    camera: object | None
+    mirror: object | None
+    source: str
+
+    @property
+    def rig(self):
+        """The nominal rig, or None without a camera or a mirror."""
+        from spherecat.model.rig import Rig
+
+        return None if self.camera is None or self.mirror is None else Rig(self.camera, self.mirror)
+
+
+def nominal(directory: Path, truth=None, scene=None, camera=None, board: Board | None = None,
+            mirror=None) -> Nominal:
+    """The board, camera and nominal mirror of DIR, from the first of these that has them:
+
+    the arguments (``camera`` a Camera, e.g. from a ``--camera`` file; ``mirror`` a
+    SphericalMirror, e.g. from --init-center/--init-radius), the scene file ``scene``,
+    ``truth`` (DIR/truth.json, read, or None). A folder of photos has neither file:
+    ``board`` is then required, the camera and mirror are optional. A ``board`` that
+    contradicts the scene's or the truth's is an error: the detections would be of
+    another board.
+    """
+    from spherecat.render.truth import TRUTH_FILE
+    from spherecat.scene.scenefile import load_scene
+
     if scene is not None:
-        from spherecat.scene.scenefile import load_scene
-
-        sc_ = load_scene(scene)
-        rig, board, source = sc_.rig, sc_.board, str(scene)
+        known, source = load_scene(scene), str(scene)
     elif truth is not None:
-        rig, board, source = truth.rig, truth.board, str(truth_path)
+        known, source = truth, str(directory / TRUTH_FILE)
+    elif board is None:
+        raise ValueError(f"{directory}: no {TRUTH_FILE}; for a folder of photos give the board "
+                         "(--board COLSxROWSxSQUARE, e.g. 8x6x12), or a scene file (--scene SCENE)")
     else:
-        raise ValueError(f"{directory}: no {TRUTH_FILE}; give a scene file (--scene SCENE) for a folder of images")
-    if truth is not None:
-        views = [(v.id, v.image) for v in truth.views]
-    else:
-        files = sorted(p for p in directory.iterdir()
-                       if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
-        views = [(p.stem, p.name) for p in files]
-        _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
-                                                         f"{view_id!r}; rename or remove all but one")
-    return rig, board, views, source
+        return Nominal(board, camera, mirror, "command line")
+    if board is not None and board != known.board:
+        raise ValueError(f"--board: {board.spec} is not the board of {source} ({known.board.spec})")
+    return Nominal(known.board, known.camera if camera is None else camera,
+                   known.mirror if mirror is None else mirror, source)
+
+
+def view_list(directory: Path, truth_views=None):
+    """[(id, image name)]: the truth's views (``truth_views``), or every image file of DIR
+    in name order, each view's id its file stem (two files with one stem: ValueError)."""
+    from spherecat.render.truth import CONTACT_SHEET
+
+    if truth_views is not None:
+        return [(v.id, v.image) for v in truth_views]
+    files = sorted(p for p in directory.iterdir()
+                   if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
+    views = [(p.stem, p.name) for p in files]
+    _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
+                                                     f"{view_id!r}; rename or remove all but one")
+    return views
 
 
 def _reject_duplicates(views, message) -> None:
@@ -921,10 +960,13 @@ def _read_image(path: Path) -> tuple[np.ndarray | None, str]:
     return image, ""
 
 
-def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
+def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings, camera=None) -> BoardDetection:
     image, reason = _read_image(path)
     if image is None:
         return _not_found(board, reason)
+    if camera is not None and (image.shape[1], image.shape[0]) != tuple(camera.size):
+        return _not_found(board, f"image is {image.shape[1]}x{image.shape[0]} px, the camera's is "
+                                 f"{camera.width}x{camera.height}")
     try:
         return detect_corners(image, board, rig, settings)
     except ValueError as exc:  # an image the detector cannot take (e.g. 2 channels)
@@ -947,13 +989,24 @@ def _view_json(view: ViewDetection) -> dict:
     }
 
 
-def detect_dataset(directory, scene=None, progress: bool = True, settings: DetectorSettings | None = None) -> Detections:
+def detect_dataset(directory, scene=None, progress: bool = True, settings: DetectorSettings | None = None, *,
+                   camera=None, board: Board | None = None, mirror=None) -> Detections:
     """Detect the board in every view of ``directory`` and write ``detections.json``.
 
     directory: a rendered set (its truth.json gives the camera, board, nominal mirror
-        and view list) or, with ``scene``, a folder of images (every image file, sorted
-        by name; ids are the file stems; a truth.json there still gives the view list).
+        and view list), or a folder of photos: every image file, in name order, each
+        view's id its file stem.
     scene: a scene file (TOML) whose camera, board and mirror (nominal) to use.
+    camera, board, mirror: a Camera, Board and nominal SphericalMirror that replace the
+        truth's or the scene's (see :func:`nominal`); a folder of photos needs the board.
+        The nominal rig (camera and mirror) gives the orientation rules of the module
+        docstring. Without it (a photo folder without a camera file or an initial
+        mirror) handedness comes from the flip and the 180-degree turn of a board whose
+        corner counts have an even sum (8x6) stays unresolved ("flip+unresolved", SB's
+        order after the flip). A mirror calibration does not need it resolved: the turn
+        is a rotation about the board's normal, the same rigid board seen from the same
+        side, so only the board frame's origin differs; poses compared with a truth do.
+        With a camera alone the image size is still checked.
     progress: show a progress bar on stderr.
     settings: :class:`DetectorSettings` (defaults when None).
 
@@ -962,38 +1015,45 @@ def detect_dataset(directory, scene=None, progress: bool = True, settings: Detec
     file or the scene file is unusable. ``detections.json`` (format :data:`FORMAT`) is
     written atomically; see :func:`load_detections`.
     """
-    doc, result = _detect_views(directory, scene, progress, settings)
+    doc, result = _detect_views(directory, scene, progress, settings, camera=camera, board=board, mirror=mirror)
     atomic.write_json(result.path, doc)
     return result
 
 
-def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None) -> tuple[dict, Detections]:
+def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None, *, camera=None,
+                  board=None, mirror=None) -> tuple[dict, Detections]:
     """Detect every view of ``directory`` (see :func:`detect_dataset`) without writing:
     (the detections.json document, the Detections with the path it is meant for)."""
     from tqdm import tqdm
+
+    from spherecat.render.truth import TRUTH_FILE, load_truth
 
     directory = Path(directory)
     if not directory.is_dir():
         raise ValueError(f"{directory}: not a folder")
     settings = DetectorSettings() if settings is None else settings
-    rig, board, views, source = _view_list(directory, scene)
+    truth = load_truth(directory / TRUTH_FILE) if (directory / TRUTH_FILE).is_file() else None
+    known = nominal(directory, truth, scene, camera, board, mirror)
+    views = view_list(directory, None if truth is None else truth.views)
+    board, rig = known.board, known.rig
     started = time.perf_counter()
     results = []
     for view_id, image in tqdm(views, desc="detect", unit="view", disable=not progress, file=sys.stderr):
         t0 = time.perf_counter()
-        det = _detect_file(directory / image, board, rig, settings)
+        det = _detect_file(directory / image, board, rig, settings, known.camera)
         results.append(ViewDetection(
             id=view_id, image=image, found=det.found, reason=det.reason, ordering=det.ordering,
             n_found=det.n_found, corners_px=det.corners_px, flags=det.flags, initial_px=det.initial_px,
             pose=det.pose, fit_rms_px=det.fit_rms_px, time_s=time.perf_counter() - t0,
         ))
     out = directory / DETECTIONS_FILE
+    cam, mir = known.camera, known.mirror
     doc = {
         "format": FORMAT,
-        "source": source,
+        "source": known.source,
         "board": {"cols": board.cols, "rows": board.rows, "square": board.square, "border": board.border},
-        "camera": {"width": rig.camera.width, "height": rig.camera.height},
-        "mirror": {"center": rig.mirror.center, "radius": rig.mirror.radius},
+        "camera": None if cam is None else {"width": cam.width, "height": cam.height},
+        "mirror": None if mir is None else {"center": mir.center, "radius": mir.radius},
         "settings": dataclasses.asdict(settings),
         "flag_bits": {flag.name: int(flag) for flag in CornerFlag},
         "n_views": len(results),
@@ -1001,7 +1061,8 @@ def _detect_views(directory, scene, progress: bool, settings: DetectorSettings |
         "time_s": time.perf_counter() - started,
         "views": [_view_json(r) for r in results],
     }
-    return doc, Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
+    return doc, Detections(board=board, views=tuple(results), source=known.source, path=out,
+                           settings=doc["settings"])
 
 
 def _pixels_array(value, n: int, where: str) -> np.ndarray:
@@ -1081,9 +1142,12 @@ def _view_from_json(v, board: Board, where: str) -> ViewDetection:
 
 def add_arguments(parser) -> None:
     """Arguments of ``spherecat detect``."""
-    parser.add_argument("dir", metavar="DIR", help="a rendered set (with truth.json), or a folder of images with --scene")
+    parser.add_argument("dir", metavar="DIR", help="a rendered set (with truth.json), or a folder of photos "
+                        "(images only, taken in name order; with --board, or --scene)")
     parser.add_argument("--scene", metavar="SCENE", default=None,
                         help="scene file giving the camera, board and nominal mirror (for a folder of real images)")
+    add_rig_arguments(parser, what="the nominal mirror of the orientation rules; without it and --camera an 8x6 "
+                      "board's 180-degree turn stays unresolved, which the mirror calibration does not mind")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -1097,7 +1161,9 @@ def run(args) -> int:
     message says so); 2 for unusable input or an unwritable DIR/detections.json.
     """
     output_dir(args.dir, files=[DETECTIONS_FILE], what="DIR")
-    doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None)
+    camera, mirror = camera_argument(args), mirror_argument(args)
+    doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None, camera=camera,
+                                board=args.board, mirror=mirror)
     corners = sum(v.n_found for v in result.views)
     summary = f"{result.n_found}/{len(result.views)} boards found, {corners} corners"
     for v in result.views:

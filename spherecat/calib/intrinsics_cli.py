@@ -31,7 +31,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from spherecat.calib.detect import IMAGE_SUFFIXES, _read_image, _reject_duplicates, detect_direct
+from spherecat.calib.detect import IMAGE_SUFFIXES, _read_image, detect_direct, view_list
 from spherecat.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from spherecat.cli import board_spec, command
 from spherecat.io.camerafile import write_camera
@@ -48,7 +48,7 @@ def direct_views(directory: Path, board: Board | None):
     must be the truth's). Without: every image file in name order, ``board`` required.
     ValueError naming DIR or the file for what cannot be used.
     """
-    from spherecat.render.truth import CONTACT_SHEET, TRUTH_FILE, load_truth
+    from spherecat.render.truth import TRUTH_FILE, load_truth
 
     truth_path = directory / TRUTH_FILE
     if truth_path.is_file():
@@ -61,13 +61,9 @@ def direct_views(directory: Path, board: Board | None):
         return truth.board, truth.camera.size, views, str(truth_path)
     if board is None:
         raise ValueError(f"{directory}: no truth.json; give the board (--board COLSxROWSxSQUARE, e.g. 8x6x12)")
-    files = sorted(p for p in directory.iterdir()
-                   if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
-    if not files:
+    views = view_list(directory)
+    if not views:
         raise ValueError(f"{directory}: no image files ({', '.join(IMAGE_SUFFIXES)})")
-    views = [(p.stem, p.name) for p in files]
-    _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
-                                                     f"{view_id!r}; rename or remove all but one")
     return board, None, views, str(directory)
 
 

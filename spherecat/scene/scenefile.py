@@ -25,6 +25,11 @@ are part of the schema; each says why it is where it is::
     seed = 7                         # int in [0, 2**63 - 1] (TOML's integer range);
                                      #   every random choice derives from it
     [camera]
+    file                             # optional camera file (spherecat's camera.json or OpenCV's
+                                     #   FileStorage YAML/XML/JSON, see spherecat.io.camerafile),
+                                     #   relative to the scene file; it gives the image size, K
+                                     #   and dist (4, 5 or 8 terms) instead of the fields below,
+                                     #   which must then be left out (sensor stays)
     width, height                    # int in [1, 16384] pixels: 2**14, more than the
                                      #   widest machine-vision sensor (14204 px, 151 MP)
     fx, fy                           # pixels, in [0.01, 100] * max(width, height): a field
@@ -192,7 +197,7 @@ class Scene:
 
 _KEYS: dict[str, tuple[str, ...]] = {
     "": ("name", "seed", "camera", "mirror", "board", "views", "render"),
-    "camera": ("width", "height", "fx", "fy", "cx", "cy", "skew", "dist", "sensor"),
+    "camera": ("file", "width", "height", "fx", "fy", "cx", "cy", "skew", "dist", "sensor"),
     "camera.sensor": (
         "model", "bits", "exposure", "full_well", "shot_noise", "read_noise", "gain",
         "black_level", "blur_sigma",
@@ -391,20 +396,34 @@ def load_scene(path: str | Path, overrides: Mapping[str, Any] | None = None) -> 
     A leading UTF-8 byte-order mark is skipped (``utf-8-sig``).
     """
     path = Path(path)
+    data = _read(path)
+    if overrides:
+        data = apply_overrides(data, overrides, str(path))
+    return _build(data, str(path), path)
+
+
+def _read(path: Path) -> dict:
+    """The raw table of the TOML file ``path``; SceneError for what cannot be read."""
     source = str(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(source, "(file)", f"cannot read: {exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         match = re.search(r"at line (\d+)", str(exc))
         where = f"line {match.group(1)}" if match else "(syntax)"
         raise SceneError(source, where, f"invalid TOML: {exc}") from None
-    if overrides:
-        data = apply_overrides(data, overrides, source)
-    return _build(data, source, path)
+
+
+def camera_override(path: str | Path, camera_file: str | Path) -> dict:
+    """Overrides (for :func:`load_scene`) that replace the scene's camera by ``camera_file``:
+    ``{"camera": {"file": absolute path, "sensor": the scene's [camera.sensor]}}``, so the
+    file's image size, K and dist stand in for the scene's and its sensor stays."""
+    camera = _read(Path(path)).get("camera")
+    sensor = camera.get("sensor") if isinstance(camera, dict) else None
+    return {"camera": {"file": str(Path(camera_file).resolve()), **({} if sensor is None else {"sensor": sensor})}}
 
 
 def scene_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scene:
@@ -436,7 +455,7 @@ def _build(data: dict, source: str, path: Path | None) -> Scene:
         raise top.error("name", problem)
     seed = top.integer("seed", low=0, high=2**63 - 1, why="TOML's integer range")
     cam_t = top.table("camera", "camera")
-    camera = _camera(cam_t)
+    camera = _camera_file(cam_t, path) if "file" in cam_t.data else _camera(cam_t)
     sensor = _sensor(cam_t.table("sensor", "camera.sensor"), camera)
     mirror = _mirror(top.table("mirror", "mirror"))
     board = _board(top.table("board", "board"))
@@ -466,6 +485,23 @@ def _camera(t: _Table) -> Camera:
                       size=(width, height))
     except ValueError as exc:
         raise t.error(None, str(exc)) from None
+
+
+def _camera_file(t: _Table, path: Path | None) -> Camera:
+    """The camera of ``camera.file`` (relative to the scene file's folder; to the current
+    folder for a scene built from a dict). The file replaces the intrinsic fields, so
+    giving both is an error rather than a silent choice."""
+    from spherecat.io.camerafile import CameraFileError, load_camera
+
+    both = [key for key in t.data if key not in ("file", "sensor")]
+    if both:
+        raise t.error("file", f"a camera file replaces {', '.join(both)}: give either camera.file or the fields")
+    name = t.string("file")
+    target = Path(name) if path is None else path.parent / name
+    try:
+        return load_camera(target).camera
+    except CameraFileError as exc:
+        raise t.error("file", str(exc)) from None
 
 
 def _mirror(t: _Table) -> SphericalMirror:

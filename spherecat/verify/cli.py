@@ -15,7 +15,7 @@ from pathlib import Path
 
 from spherecat.cli import command
 from spherecat.io.outputs import output_dir
-from spherecat.scene.scenefile import load_scene, parse_override
+from spherecat.scene.scenefile import camera_override, load_scene, parse_override
 from spherecat.verify.regression import regression_table
 from spherecat.verify.runfolder import INCOMING, MARKER
 from spherecat.verify.suite import load_suite, plain_name, run_suite
@@ -53,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "spherecat.calibrators, module:function or file.py:function (default: spherecat's own)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a scene field, e.g. --set render.spp=64 (repeatable; not with --suite)")
+    parser.add_argument("--camera", metavar="FILE", help="camera file (spherecat's camera.json or OpenCV's "
+                        "FileStorage YAML/XML/JSON) that replaces the scene's camera (not with --suite)")
     parser.add_argument("--rerender", action="store_true", help="delete DIR/renders first instead of reusing it")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -85,8 +87,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _suite(args) -> list:
-    if args.scene or args.overrides:
-        raise ValueError("--suite: give either a suite or a SCENE (with --set), not both")
+    if args.scene or args.overrides or args.camera:
+        raise ValueError("--suite: give either a suite or a SCENE (with --set or --camera), not both")
     suite = load_suite(args.suite)
     if args.thresholds:
         suite = replace(suite, thresholds=load_thresholds(args.thresholds))
@@ -99,9 +101,11 @@ def _suite(args) -> list:
 def _scene(args) -> list:
     path = Path(args.scene) if args.scene else default_scene()
     overrides = dict(parse_override(o) for o in args.overrides)
+    if args.camera:
+        overrides.update(camera_override(path, args.camera))
     name = plain_name(load_scene(path, overrides=overrides).name, f"{path}: name")
     th = load_thresholds(args.thresholds)
-    out = _check_outputs(DEFAULT_OUT / name if args.out is None else args.out, [path, args.thresholds],
+    out = _check_outputs(DEFAULT_OUT / name if args.out is None else args.out, [path, args.thresholds, args.camera],
                          baseline=args.baseline)
     return [validate_scene(path, out, overrides=overrides, limits=th.for_scene(name), tolerances=th.tolerances,
                            projector=args.projector, calibrator=args.calibrator, baseline=args.baseline,
