@@ -263,7 +263,8 @@ def test_unreadable_dataset_exits_2(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     cal.add_arguments(parser)
     assert cal.run(parser.parse_args([str(tmp_path)])) == 2
-    assert "truth.json" in capsys.readouterr().err
+    # A folder without truth.json may be a folder of photos: what it lacks first is detect's output.
+    assert "detections.json: cannot read" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- outliers
