@@ -192,30 +192,30 @@ def _opencv_file(path, camera, n_dist):
     return path
 
 
-@pytest.fixture(scope="module")
-def distorted_set(tmp_path_factory):
-    """A detected set (truth.json, detections.json) of the quick scene with a distorted
-    lens whose k3 is 0, so that 4 and 5 terms are the same camera."""
+def write_distorted_set(folder, dist):
+    """A detected set (truth.json, detections.json) of the quick scene with lens distortion
+    ``dist``; returns the scene."""
     from test_calibrate import write_dataset
 
     scene = load_scene(QUICK)
-    camera = Camera(scene.camera.K, [-0.12, 0.085, 8e-4, -5e-4, 0.0], scene.camera.size)
-    scene = replace(scene, camera=camera)
-    folder = tmp_path_factory.mktemp("distorted")
+    scene = replace(scene, camera=Camera(scene.camera.K, dist, scene.camera.size))
     write_dataset(folder, scene, 0.05, [True] * len(scene.poses), seed=3)
-    return folder, scene
+    return scene
 
 
-@pytest.mark.parametrize("suffix", [".yml", ".xml", ".json"])
-@pytest.mark.parametrize("n_dist", [4, 5])
-def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, tmp_path, suffix, n_dist):
-    """calibrate --camera with a cv2.FileStorage file of the truth's intrinsics: the same
-    calibration as from truth.json alone, to 1e-9 relative."""
-    folder, scene = distorted_set
+@pytest.fixture(scope="module")
+def distorted_set(tmp_path_factory):
+    """The quick scene's set with a distorted lens whose k3 is 0, so that 4 and 5 terms
+    are the same camera."""
+    folder = tmp_path_factory.mktemp("distorted")
+    return folder, write_distorted_set(folder, [-0.12, 0.085, 8e-4, -5e-4, 0.0])
+
+
+def assert_same_calibration(folder, camera_file, tmp_path):
+    """calibrate --camera FILE gives the calibration of truth.json alone, to 1e-9 relative."""
     reference = cal.calibrate_dataset(folder, seed=1)
-    path = _opencv_file(tmp_path / f"camera{suffix}", scene.camera, n_dist)
     out = tmp_path / "calib.json"
-    assert cli.main(["calibrate", str(folder), "--camera", str(path), "--seed", "1", "--out", str(out)]) == 0
+    assert cli.main(["calibrate", str(folder), "--camera", str(camera_file), "--seed", "1", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert reference.success
     np.testing.assert_allclose(doc["mirror"]["center"], reference.mirror.center, rtol=1e-9)
@@ -223,6 +223,31 @@ def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, tmp_path
     for view, (_, pose) in zip(doc["views"], reference.poses):
         np.testing.assert_allclose(view["tvec"], pose.tvec, rtol=1e-9)
         np.testing.assert_allclose(view["rvec"], pose.rvec, rtol=1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".yml", ".xml", ".json"])
+@pytest.mark.parametrize("n_dist", [4, 5])
+def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, tmp_path, suffix, n_dist):
+    """A cv2.FileStorage file of the truth's intrinsics, 4 or 5 terms."""
+    folder, scene = distorted_set
+    assert_same_calibration(folder, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, n_dist), tmp_path)
+
+
+def _rational_camera_supported() -> bool:
+    try:
+        Camera(K_QUICK, np.zeros(8), SIZE)
+        return True
+    except ValueError:
+        return False
+
+
+@pytest.mark.xfail(not _rational_camera_supported(), strict=True,
+                   reason="the 8-term camera is another branch's (model); this turns green once it is merged")
+@pytest.mark.parametrize("suffix", [".yml", ".xml", ".json"])
+def test_rational_opencv_camera_file_gives_the_truths_calibration(tmp_path, suffix):
+    """The same with the 8-term rational model (k4, k5, k6)."""
+    scene = write_distorted_set(tmp_path, [-0.12, 0.085, 8e-4, -5e-4, 0.01, 0.02, -0.01, 0.005])
+    assert_same_calibration(tmp_path, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, 8), tmp_path)
 
 
 def test_camera_file_replaces_the_truths_camera(distorted_set, tmp_path):
@@ -315,20 +340,28 @@ def test_fit_on_a_bound_names_it(distorted_set, tmp_path, capsys):
     assert "--center-box: expected a half-width > 0 mm" in capsys.readouterr().err
 
 
-def test_photo_folder_detect_size_check_and_no_rig(tmp_path):
-    """A photo folder: --board alone (no rig: the flip and colour decide the order),
-    and a camera whose size is not the images' makes each view 'not found' with why."""
+def test_photo_folder_detect_formats_size_check_and_no_rig(tmp_path):
+    """A photo folder of png, jpg, tif and bmp files, 8 and 16 bit, grey and colour, read
+    in name order with the file stems as ids; --board alone (no rig: the flip and the
+    colour decide the order); a camera whose size is not the images' makes each view
+    'not found' with why."""
     scene = load_scene(QUICK)
     photos = tmp_path / "photos"
     photos.mkdir()
     pose = scene.poses[0]
     image = imaging.render_view(scene.rig, scene.board, pose, coarse=2, fine=21)
-    cv2.imwrite(str(photos / "a.png"), imaging.to_uint8(image))
+    grey16 = np.clip(np.rint(image * 65535), 0, 65535).astype(np.uint16)
+    colour8 = cv2.cvtColor(imaging.to_uint8(image), cv2.COLOR_GRAY2BGR)
+    cv2.imwrite(str(photos / "d_grey8.bmp"), imaging.to_uint8(image))
+    cv2.imwrite(str(photos / "a_grey16.png"), grey16)
+    cv2.imwrite(str(photos / "c_colour16.tif"), cv2.cvtColor(grey16, cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(photos / "b_colour8.jpg"), colour8, [cv2.IMWRITE_JPEG_QUALITY, 98])
     found = detect.detect_dataset(photos, progress=False, board=scene.board)
+    assert [v.id for v in found.views] == ["a_grey16", "b_colour8", "c_colour16", "d_grey8"]
     truth = view_truth(scene.rig, scene.board, pose, 0).corners_px
-    v = found.views[0]
-    assert v.id == "a" and v.found and v.ordering == "flip+colour"
-    assert np.nanmax(np.hypot(*(v.corners_px - truth).T)) < 0.2
+    for v in found.views:
+        assert v.found and v.ordering == "flip+colour", (v.id, v.reason)
+        assert np.nanmax(np.hypot(*(v.corners_px - truth).T)) < 0.3, v.id
     small = Camera(scene.camera.K, None, (320, 240))
     v = detect.detect_dataset(photos, progress=False, board=scene.board, camera=small).views[0]
     assert not v.found and "the camera's is 320x240" in v.reason

@@ -1,9 +1,11 @@
 """Chessboard corners in images of a board reflected in the spherical mirror.
 
 ``detect_corners(image, board, rig)`` finds one board's inner corners in one image;
-``detect_dataset(DIR)`` does it for every view of a rendered set (or a folder of real
-images paired with a scene file) and writes ``DIR/detections.json``; ``spherecat
-detect DIR`` is its command line (:func:`add_arguments`, :func:`run`).
+``detect_direct(image, board)`` does it for a direct view (the board seen by the camera
+itself, for the intrinsics); ``detect_dataset(DIR)`` does it for every view of a
+rendered set, or of a folder of photos (with a scene file, or with the board and
+optionally a camera file and an initial mirror), and writes ``DIR/detections.json``;
+``spherecat detect DIR`` is its command line (:func:`add_arguments`, :func:`run`).
 
 Method
 ------
@@ -70,6 +72,29 @@ geometry left one candidate), "flip+colour", "flip+canonical", or, without a rig
 "flip+colour" or "flip+unresolved" (the SB order after the flip, 180-degree turn not
 resolved). When the rules leave no candidate, or more than one, the view is reported
 not found ("ambiguous orientation", "no rigid board pose explains the corners", ...).
+
+Photo folders. No truth is needed by any rule above: with a camera file and an initial
+mirror (--camera, --init-center, --init-radius) they run as written, the initial mirror
+being the nominal one. Without them the order is "flip+colour" or "flip+unresolved":
+handedness from the flip, the 180-degree turn of an 8x6 board left as SB gives it.
+The mirror calibration does not need it resolved (the turn is a rotation about the
+board's normal: the same rigid board seen from the same side, with its origin at the
+opposite corner); only poses compared with a truth would differ.
+
+Direct views (:func:`detect_direct`). No flip (a direct view keeps the board's
+handedness) and no rig; the candidates are judged by, in turn:
+
+- *handedness*: the printed face looks at the camera, so the board's x and y axes,
+  averaged over the grid, turn like the image's u and v (cross product > 0, v down);
+  this removes the mirror-image orders;
+- *colour*, as above (decides the 180-degree turn of 9x6 boards);
+- *canonical orientation*: the board's y axis points down the image, its unit image
+  direction's v component > ``canonical_margin``: the image counterpart of the mirror
+  views' R[1, 1] > 0, decided without a pose. An 8x6 board held upside down is
+  therefore reported in its 180-degree turn. For intrinsics this is harmless: every
+  view has its own pose, and the turn is the same rigid board.
+
+``ordering`` is then "direct", "direct+colour" or "direct+canonical".
 
 Failure modes
 -------------
