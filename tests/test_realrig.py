@@ -211,9 +211,14 @@ def distorted_set(tmp_path_factory):
     return folder, write_distorted_set(folder, [-0.12, 0.085, 8e-4, -5e-4, 0.0])
 
 
-def assert_same_calibration(folder, camera_file, tmp_path):
-    """calibrate --camera FILE gives the calibration of truth.json alone, to 1e-9 relative."""
-    reference = cal.calibrate_dataset(folder, seed=1)
+@pytest.fixture(scope="module")
+def reference(distorted_set):
+    """The calibration of the distorted set from its truth.json alone."""
+    return cal.calibrate_dataset(distorted_set[0], seed=1)
+
+
+def assert_same_calibration(folder, camera_file, tmp_path, reference):
+    """calibrate --camera FILE gives ``reference``, the calibration of truth.json alone, to 1e-9 relative."""
     out = tmp_path / "calib.json"
     assert cli.main(["calibrate", str(folder), "--camera", str(camera_file), "--seed", "1", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
@@ -227,10 +232,11 @@ def assert_same_calibration(folder, camera_file, tmp_path):
 
 @pytest.mark.parametrize("suffix", [".yml", ".xml", ".json"])
 @pytest.mark.parametrize("n_dist", [4, 5])
-def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, tmp_path, suffix, n_dist):
+def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, reference, tmp_path, suffix, n_dist):
     """A cv2.FileStorage file of the truth's intrinsics, 4 or 5 terms."""
     folder, scene = distorted_set
-    assert_same_calibration(folder, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, n_dist), tmp_path)
+    assert_same_calibration(folder, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, n_dist), tmp_path,
+                            reference)
 
 
 def _rational_camera_supported() -> bool:
@@ -247,16 +253,17 @@ def _rational_camera_supported() -> bool:
 def test_rational_opencv_camera_file_gives_the_truths_calibration(tmp_path, suffix):
     """The same with the 8-term rational model (k4, k5, k6)."""
     scene = write_distorted_set(tmp_path, [-0.12, 0.085, 8e-4, -5e-4, 0.01, 0.02, -0.01, 0.005])
-    assert_same_calibration(tmp_path, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, 8), tmp_path)
+    assert_same_calibration(tmp_path, _opencv_file(tmp_path / f"camera{suffix}", scene.camera, 8), tmp_path,
+                            cal.calibrate_dataset(tmp_path, seed=1))
 
 
-def test_camera_file_replaces_the_truths_camera(distorted_set, tmp_path):
+def test_camera_file_replaces_the_truths_camera(distorted_set, reference, tmp_path):
     """Another camera in the file is what the fit uses: the result moves."""
     folder, scene = distorted_set
     other = Camera(scene.camera.K * [[1.01], [1.01], [1.0]], scene.camera.dist, scene.camera.size)
     path = _opencv_file(tmp_path / "camera.yml", other, 5)
     moved = cal.calibrate_dataset(folder, seed=1, camera=load_camera(path).camera)
-    assert abs(moved.mirror.radius - cal.calibrate_dataset(folder, seed=1).mirror.radius) > 1e-3
+    assert abs(moved.mirror.radius - reference.mirror.radius) > 1e-3
 
 
 def _scene_with_camera_file(tmp_path, camera_lines):
