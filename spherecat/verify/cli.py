@@ -100,9 +100,10 @@ def _suite(args) -> list:
 
 def _scene(args) -> list:
     path = Path(args.scene) if args.scene else default_scene()
-    overrides = dict(parse_override(o) for o in args.overrides)
-    if args.camera:
-        overrides.update(camera_override(path, args.camera))
+    # The camera file first, so that a --set camera.fx=... after it is refused (camera.file
+    # and the fields it replaces), not silently dropped.
+    overrides = {**(camera_override(path, args.camera) if args.camera else {}),
+                 **dict(parse_override(o) for o in args.overrides)}
     name = plain_name(load_scene(path, overrides=overrides).name, f"{path}: name")
     th = load_thresholds(args.thresholds)
     out = _check_outputs(DEFAULT_OUT / name if args.out is None else args.out, [path, args.thresholds, args.camera],
