@@ -1,9 +1,11 @@
 """Chessboard corners in images of a board reflected in the spherical mirror.
 
 ``detect_corners(image, board, rig)`` finds one board's inner corners in one image;
-``detect_dataset(DIR)`` does it for every view of a rendered set (or a folder of real
-images paired with a scene file) and writes ``DIR/detections.json``; ``spherecat
-detect DIR`` is its command line (:func:`add_arguments`, :func:`run`).
+``detect_direct(image, board)`` does it for a direct view (the board seen by the camera
+itself, for the intrinsics); ``detect_dataset(DIR)`` does it for every view of a
+rendered set, or of a folder of photos (with a scene file, or with the board and
+optionally a camera file and an initial mirror), and writes ``DIR/detections.json``;
+``spherecat detect DIR`` is its command line (:func:`add_arguments`, :func:`run`).
 
 Method
 ------
@@ -71,6 +73,29 @@ geometry left one candidate), "flip+colour", "flip+canonical", or, without a rig
 resolved). When the rules leave no candidate, or more than one, the view is reported
 not found ("ambiguous orientation", "no rigid board pose explains the corners", ...).
 
+Photo folders. No truth is needed by any rule above: with a camera file and an initial
+mirror (--camera, --init-center, --init-radius) they run as written, the initial mirror
+being the nominal one. Without them the order is "flip+colour" or "flip+unresolved":
+handedness from the flip, the 180-degree turn of an 8x6 board left as SB gives it.
+The mirror calibration does not need it resolved (the turn is a rotation about the
+board's normal: the same rigid board seen from the same side, with its origin at the
+opposite corner); only poses compared with a truth would differ.
+
+Direct views (:func:`detect_direct`). No flip (a direct view keeps the board's
+handedness) and no rig; the candidates are judged by, in turn:
+
+- *handedness*: the printed face looks at the camera, so the board's x and y axes,
+  averaged over the grid, turn like the image's u and v (cross product > 0, v down);
+  this removes the mirror-image orders;
+- *colour*, as above (decides the 180-degree turn of 9x6 boards);
+- *canonical orientation*: the board's y axis points down the image, its unit image
+  direction's v component > ``canonical_margin``: the image counterpart of the mirror
+  views' R[1, 1] > 0, decided without a pose. An 8x6 board held upside down is
+  therefore reported in its 180-degree turn. For intrinsics this is harmless: every
+  view has its own pose, and the turn is the same rigid board.
+
+``ordering`` is then "direct", "direct+colour" or "direct+canonical".
+
 Failure modes
 -------------
 Nothing about an image raises: a view without a usable board is a ``BoardDetection``
@@ -91,7 +116,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from spherecat.cli import command
+from spherecat.cli import add_rig_arguments, camera_argument, command, mirror_argument
 from spherecat.io import atomic
 from spherecat.io.outputs import output_dir
 from spherecat.scene.board import Board
@@ -297,21 +322,22 @@ def _local_contrast(img: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(128.0 + 50.0 * z), 0, 255).astype(np.uint8)
 
 
-def _find_sb(img: np.ndarray, board: Board) -> np.ndarray | None:
+def _find_sb(img: np.ndarray, board: Board, flip: bool = True) -> np.ndarray | None:
     """SB's corners (rows, cols, 2) in the original image's pixels, in SB's order.
 
     img: the grey image. Tries :data:`SB_ATTEMPTS` on its 8-bit copy or its
-    local-contrast version, each horizontally flipped.
+    local-contrast version, each horizontally flipped when ``flip`` (mirror views).
     """
     images = {False: _to_uint8(img)}
     for local, flags in SB_ATTEMPTS:
         if local not in images:
             images[local] = _local_contrast(img)
-        flipped = np.ascontiguousarray(images[local][:, ::-1])
-        ok, corners = cv2.findChessboardCornersSB(flipped, (board.cols, board.rows), flags=flags)
+        seen = np.ascontiguousarray(images[local][:, ::-1]) if flip else images[local]
+        ok, corners = cv2.findChessboardCornersSB(seen, (board.cols, board.rows), flags=flags)
         if ok and corners is not None and corners.shape[0] == board.n:
             px = corners.reshape(board.rows, board.cols, 2).astype(np.float64)
-            px[..., 0] = img.shape[1] - 1 - px[..., 0]
+            if flip:
+                px[..., 0] = img.shape[1] - 1 - px[..., 0]
             return px
     return None
 
@@ -654,29 +680,39 @@ def _recover(img, corners, usable, model, tol, half, field, settings) -> dict[in
     return {int(k): again.points[i] for i, k in enumerate(todo) if keep[i]}
 
 
-def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | None = None) -> BoardDetection:
-    """Find ``board``'s inner corners in ``image`` (see the module docstring).
+@dataclass(frozen=True)
+class _Corners:
+    """Refined corners in SB's order, before the order is resolved (N = board.n).
 
-    image: (H, W) grey or (H, W, 3|4) BGR(A) array, uint8, uint16 or float (any range).
-    board: the board (inner corner counts, square size).
-    rig: the nominal rig (sc.Rig) for the orientation rules and the image-size check;
-        None skips them (the 180-degree turn of 8x6 boards then stays unresolved).
-    settings: :class:`DetectorSettings` (defaults when None).
-    Returns a :class:`BoardDetection`; never raises for what the image shows.
+    img: the grey image as float64; corners: (N, 2) px, NaN where unusable; usable:
+    (N,) bool; flags: (N,) uint8 :class:`CornerFlag` bits; start: (N, 2) SB's estimates.
     """
-    settings = DetectorSettings() if settings is None else settings
+
+    img: np.ndarray
+    corners: np.ndarray
+    usable: np.ndarray
+    flags: np.ndarray
+    start: np.ndarray
+
+
+def _find_corners(image, board: Board, rig, size, settings: DetectorSettings, flip: bool):
+    """Steps 1-4 of the module docstring: a :class:`_Corners`, or a not-found BoardDetection.
+
+    rig: the nominal rig for the grid check's pose model, or None (the pixels
+    themselves are checked). size: the camera's (width, height) to check the image
+    against, or None. flip: find on the horizontally flipped image (mirror views).
+    """
     if not isinstance(board, Board):
         raise ValueError(f"board: expected a spherecat.scene.board.Board, got {type(board).__name__}")
     img = _grey(image)
-    if rig is not None and (img.shape[1], img.shape[0]) != tuple(rig.camera.size):
-        w, h = rig.camera.size
-        return _not_found(board, f"image is {img.shape[1]}x{img.shape[0]} px, the camera's is {w}x{h}")
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        return _not_found(board, f"image is {img.shape[1]}x{img.shape[0]} px, the camera's is {size[0]}x{size[1]}")
     if img.dtype.kind == "f" and not np.isfinite(img).all():
         return _not_found(board, "image has non-finite pixels")
     if not _has_contrast(img):
         return _not_found(board, "image has no contrast")
 
-    grid = _find_sb(img, board)
+    grid = _find_sb(img, board, flip)
     if grid is None:
         return _not_found(board, "no chessboard found (findChessboardCornersSB)")
     spacing = local_spacing(grid)
@@ -710,22 +746,92 @@ def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | N
             corners[k] = point
             usable[k] = True
             flags[k] = CornerFlag.DETECTED | CornerFlag.REFINED | CornerFlag.PREDICTED
+    return _Corners(img, corners, usable, flags, start)
 
-    perm, ordering, reason, estimate = resolve_ordering(img, board, corners, usable, rig, settings)
+
+def _ordered(board: Board, found: _Corners, perm, ordering: str, reason: str, estimate) -> BoardDetection:
+    """The BoardDetection of ``found`` put in board order by ``perm`` (None: not found, ``reason``)."""
     if perm is None:
         return _not_found(board, reason)
-    corners = corners[perm]
+    corners = found.corners[perm]
     return BoardDetection(
         found=True,
         corners_px=corners,
-        flags=flags[perm],
+        flags=found.flags[perm],
         reason="",
         ordering=ordering,
         n_found=int(np.isfinite(corners).all(axis=-1).sum()),
-        initial_px=start[perm],
+        initial_px=found.start[perm],
         pose=None if estimate is None else estimate.pose,
         fit_rms_px=float("nan") if estimate is None else float(estimate.rms_px),
     )
+
+
+def detect_corners(image, board: Board, rig=None, settings: DetectorSettings | None = None) -> BoardDetection:
+    """Find ``board``'s inner corners in ``image``, a view of the board in the mirror
+    (see the module docstring).
+
+    image: (H, W) grey or (H, W, 3|4) BGR(A) array, uint8, uint16 or float (any range).
+    board: the board (inner corner counts, square size).
+    rig: the nominal rig (sc.Rig) for the orientation rules and the image-size check;
+        None skips them (the 180-degree turn of 8x6 boards then stays unresolved).
+    settings: :class:`DetectorSettings` (defaults when None).
+    Returns a :class:`BoardDetection`; never raises for what the image shows.
+    """
+    settings = DetectorSettings() if settings is None else settings
+    found = _find_corners(image, board, rig, None if rig is None else rig.camera.size, settings, flip=True)
+    if isinstance(found, BoardDetection):
+        return found
+    return _ordered(board, found, *resolve_ordering(found.img, board, found.corners, found.usable, rig, settings))
+
+
+def direct_ordering(image: np.ndarray, board: Board, sb_corners: np.ndarray, usable: np.ndarray,
+                    settings: DetectorSettings = DetectorSettings()) -> tuple[np.ndarray | None, str, str]:
+    """Pick the board order of a direct view's corners, given in SB's order (no flip).
+
+    Needs no camera, mirror or truth. Returns (perm, ordering, reason) as
+    :func:`resolve_ordering` does, by the module docstring's rules for direct views:
+    handedness from the image (the printed face looks at the camera), then colour, then
+    the board's y axis down the image.
+    """
+    g = np.where(usable[:, None], sb_corners, np.nan).reshape(board.rows, board.cols, 2)
+    cands = []
+    for name, perm in _symmetries(board):
+        grid = g.reshape(-1, 2)[perm].reshape(board.rows, board.cols, 2)
+        ex = np.nanmean((grid[:, 1:] - grid[:, :-1]).reshape(-1, 2), axis=0)
+        ey = np.nanmean((grid[1:] - grid[:-1]).reshape(-1, 2), axis=0)
+        if ex[0] * ey[1] - ex[1] * ey[0] > 0:  # (u right, v down): the printed face, not its mirror image
+            colour = checker_score(image, board, grid.reshape(-1, 2))
+            cands.append((name, perm, colour, ey[1] / np.hypot(*ey)))
+    rules = ["direct"]
+    if len(cands) > 1 and max((c[2] for c in cands), default=-np.inf) >= settings.colour_min:
+        decided = [c for c in cands if c[2] >= settings.colour_min]
+        if len(decided) < len(cands):
+            cands, rules = decided, rules + ["colour"]
+    if len(cands) > 1:
+        down = [c for c in cands if c[3] > settings.canonical_margin]
+        if len(down) == 1:
+            cands, rules = down, rules + ["canonical"]
+    if len(cands) != 1:
+        detail = ", ".join(f"{c[0]}: y axis {c[3]:+.2f} down the image" for c in cands) or "no candidate"
+        return None, "", f"ambiguous orientation ({detail})"
+    return cands[0][1], "+".join(rules), ""
+
+
+def detect_direct(image, board: Board, size=None, settings: DetectorSettings | None = None) -> BoardDetection:
+    """Find ``board``'s inner corners in a direct view: the board seen by the camera
+    itself, no mirror (the views that calibrate the intrinsics).
+
+    Steps 1-4 of the module docstring without the flip (a direct view keeps the board's
+    handedness) and without a rig (the grid check works on the pixels), then
+    :func:`direct_ordering`. image, board, settings: as :func:`detect_corners`; size: the
+    camera's (width, height) to check the image against, or None. ``pose`` is None.
+    """
+    settings = DetectorSettings() if settings is None else settings
+    found = _find_corners(image, board, None, size, settings, flip=False)
+    if isinstance(found, BoardDetection):
+        return found
+    return _ordered(board, found, *direct_ordering(found.img, board, found.corners, found.usable, settings), None)
 
 
 # --------------------------------------------------------------------------- datasets
@@ -774,30 +880,69 @@ class Detections:
         return sum(v.found for v in self.views)
 
 
-def _view_list(directory: Path, scene):
-    """(rig, board, [(id, image name)], source) for a dataset folder."""
-    from spherecat.render.truth import CONTACT_SHEET, TRUTH_FILE, load_truth
+@dataclass(frozen=True)
+class Nominal:
+    """What a detection or calibration knows of the rig before the fit.
 
-    truth_path = directory / TRUTH_FILE
-    truth = load_truth(truth_path) if truth_path.is_file() else None
+    board: the board. camera: the camera, or None (a photo folder without --camera).
+    mirror: the nominal (or initial) mirror, or None. source: where they came from.
+    """
+
+    board: Board
+    camera: object | None
+    mirror: object | None
+    source: str
+
+    @property
+    def rig(self):
+        """The nominal rig, or None without a camera or a mirror."""
+        from spherecat.model.rig import Rig
+
+        return None if self.camera is None or self.mirror is None else Rig(self.camera, self.mirror)
+
+
+def nominal(directory: Path, truth=None, scene=None, camera=None, board: Board | None = None,
+            mirror=None) -> Nominal:
+    """The board, camera and nominal mirror of DIR, from the first of these that has them:
+
+    the arguments (``camera`` a Camera, e.g. from a ``--camera`` file; ``mirror`` a
+    SphericalMirror, e.g. from --init-center/--init-radius), the scene file ``scene``,
+    ``truth`` (DIR/truth.json, read, or None). A folder of photos has neither file:
+    ``board`` is then required, the camera and mirror are optional. A ``board`` that
+    contradicts the scene's or the truth's is an error: the detections would be of
+    another board.
+    """
+    from spherecat.render.truth import TRUTH_FILE
+    from spherecat.scene.scenefile import load_scene
+
     if scene is not None:
-        from spherecat.scene.scenefile import load_scene
-
-        sc_ = load_scene(scene)
-        rig, board, source = sc_.rig, sc_.board, str(scene)
+        known, source = load_scene(scene), str(scene)
     elif truth is not None:
-        rig, board, source = truth.rig, truth.board, str(truth_path)
+        known, source = truth, str(directory / TRUTH_FILE)
+    elif board is None:
+        raise ValueError(f"{directory}: no {TRUTH_FILE}; for a folder of photos give the board "
+                         "(--board COLSxROWSxSQUARE, e.g. 8x6x12), or a scene file (--scene SCENE)")
     else:
-        raise ValueError(f"{directory}: no {TRUTH_FILE}; give a scene file (--scene SCENE) for a folder of images")
-    if truth is not None:
-        views = [(v.id, v.image) for v in truth.views]
-    else:
-        files = sorted(p for p in directory.iterdir()
-                       if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
-        views = [(p.stem, p.name) for p in files]
-        _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
-                                                         f"{view_id!r}; rename or remove all but one")
-    return rig, board, views, source
+        return Nominal(board, camera, mirror, "command line")
+    if board is not None and board != known.board:
+        raise ValueError(f"--board: {board.spec} is not the board of {source} ({known.board.spec})")
+    return Nominal(known.board, known.camera if camera is None else camera,
+                   known.mirror if mirror is None else mirror, source)
+
+
+def view_list(directory: Path, truth_views=None):
+    """[(id, image name)]: the truth's views (``truth_views``), or every image file of DIR
+    in name order, each view's id its file stem (two files with one stem: ValueError)."""
+    from spherecat.render.truth import CONTACT_SHEET
+
+    if truth_views is not None:
+        return [(v.id, v.image) for v in truth_views]
+    files = sorted(p for p in directory.iterdir()
+                   if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and p.name != CONTACT_SHEET)
+    views = [(p.stem, p.name) for p in files]
+    _reject_duplicates(views, lambda view_id, names: f"{directory}: {' and '.join(names)} both give view id "
+                                                     f"{view_id!r}; rename or remove all but one")
+    return views
 
 
 def _reject_duplicates(views, message) -> None:
@@ -840,10 +985,13 @@ def _read_image(path: Path) -> tuple[np.ndarray | None, str]:
     return image, ""
 
 
-def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings) -> BoardDetection:
+def _detect_file(path: Path, board: Board, rig, settings: DetectorSettings, camera=None) -> BoardDetection:
     image, reason = _read_image(path)
     if image is None:
         return _not_found(board, reason)
+    if camera is not None and (image.shape[1], image.shape[0]) != tuple(camera.size):
+        return _not_found(board, f"image is {image.shape[1]}x{image.shape[0]} px, the camera's is "
+                                 f"{camera.width}x{camera.height}")
     try:
         return detect_corners(image, board, rig, settings)
     except ValueError as exc:  # an image the detector cannot take (e.g. 2 channels)
@@ -866,13 +1014,24 @@ def _view_json(view: ViewDetection) -> dict:
     }
 
 
-def detect_dataset(directory, scene=None, progress: bool = True, settings: DetectorSettings | None = None) -> Detections:
+def detect_dataset(directory, scene=None, progress: bool = True, settings: DetectorSettings | None = None, *,
+                   camera=None, board: Board | None = None, mirror=None) -> Detections:
     """Detect the board in every view of ``directory`` and write ``detections.json``.
 
     directory: a rendered set (its truth.json gives the camera, board, nominal mirror
-        and view list) or, with ``scene``, a folder of images (every image file, sorted
-        by name; ids are the file stems; a truth.json there still gives the view list).
+        and view list), or a folder of photos: every image file, in name order, each
+        view's id its file stem.
     scene: a scene file (TOML) whose camera, board and mirror (nominal) to use.
+    camera, board, mirror: a Camera, Board and nominal SphericalMirror that replace the
+        truth's or the scene's (see :func:`nominal`); a folder of photos needs the board.
+        The nominal rig (camera and mirror) gives the orientation rules of the module
+        docstring. Without it (a photo folder without a camera file or an initial
+        mirror) handedness comes from the flip and the 180-degree turn of a board whose
+        corner counts have an even sum (8x6) stays unresolved ("flip+unresolved", SB's
+        order after the flip). A mirror calibration does not need it resolved: the turn
+        is a rotation about the board's normal, the same rigid board seen from the same
+        side, so only the board frame's origin differs; poses compared with a truth do.
+        With a camera alone the image size is still checked.
     progress: show a progress bar on stderr.
     settings: :class:`DetectorSettings` (defaults when None).
 
@@ -881,38 +1040,45 @@ def detect_dataset(directory, scene=None, progress: bool = True, settings: Detec
     file or the scene file is unusable. ``detections.json`` (format :data:`FORMAT`) is
     written atomically; see :func:`load_detections`.
     """
-    doc, result = _detect_views(directory, scene, progress, settings)
+    doc, result = _detect_views(directory, scene, progress, settings, camera=camera, board=board, mirror=mirror)
     atomic.write_json(result.path, doc)
     return result
 
 
-def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None) -> tuple[dict, Detections]:
+def _detect_views(directory, scene, progress: bool, settings: DetectorSettings | None, *, camera=None,
+                  board=None, mirror=None) -> tuple[dict, Detections]:
     """Detect every view of ``directory`` (see :func:`detect_dataset`) without writing:
     (the detections.json document, the Detections with the path it is meant for)."""
     from tqdm import tqdm
+
+    from spherecat.render.truth import TRUTH_FILE, load_truth
 
     directory = Path(directory)
     if not directory.is_dir():
         raise ValueError(f"{directory}: not a folder")
     settings = DetectorSettings() if settings is None else settings
-    rig, board, views, source = _view_list(directory, scene)
+    truth = load_truth(directory / TRUTH_FILE) if (directory / TRUTH_FILE).is_file() else None
+    known = nominal(directory, truth, scene, camera, board, mirror)
+    views = view_list(directory, None if truth is None else truth.views)
+    board, rig = known.board, known.rig
     started = time.perf_counter()
     results = []
     for view_id, image in tqdm(views, desc="detect", unit="view", disable=not progress, file=sys.stderr):
         t0 = time.perf_counter()
-        det = _detect_file(directory / image, board, rig, settings)
+        det = _detect_file(directory / image, board, rig, settings, known.camera)
         results.append(ViewDetection(
             id=view_id, image=image, found=det.found, reason=det.reason, ordering=det.ordering,
             n_found=det.n_found, corners_px=det.corners_px, flags=det.flags, initial_px=det.initial_px,
             pose=det.pose, fit_rms_px=det.fit_rms_px, time_s=time.perf_counter() - t0,
         ))
     out = directory / DETECTIONS_FILE
+    cam, mir = known.camera, known.mirror
     doc = {
         "format": FORMAT,
-        "source": source,
+        "source": known.source,
         "board": {"cols": board.cols, "rows": board.rows, "square": board.square, "border": board.border},
-        "camera": {"width": rig.camera.width, "height": rig.camera.height},
-        "mirror": {"center": rig.mirror.center, "radius": rig.mirror.radius},
+        "camera": None if cam is None else {"width": cam.width, "height": cam.height},
+        "mirror": None if mir is None else {"center": mir.center, "radius": mir.radius},
         "settings": dataclasses.asdict(settings),
         "flag_bits": {flag.name: int(flag) for flag in CornerFlag},
         "n_views": len(results),
@@ -920,7 +1086,8 @@ def _detect_views(directory, scene, progress: bool, settings: DetectorSettings |
         "time_s": time.perf_counter() - started,
         "views": [_view_json(r) for r in results],
     }
-    return doc, Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
+    return doc, Detections(board=board, views=tuple(results), source=known.source, path=out,
+                           settings=doc["settings"])
 
 
 def _pixels_array(value, n: int, where: str) -> np.ndarray:
@@ -1000,9 +1167,12 @@ def _view_from_json(v, board: Board, where: str) -> ViewDetection:
 
 def add_arguments(parser) -> None:
     """Arguments of ``spherecat detect``."""
-    parser.add_argument("dir", metavar="DIR", help="a rendered set (with truth.json), or a folder of images with --scene")
+    parser.add_argument("dir", metavar="DIR", help="a rendered set (with truth.json), or a folder of photos "
+                        "(images only, taken in name order; with --board, or --scene)")
     parser.add_argument("--scene", metavar="SCENE", default=None,
                         help="scene file giving the camera, board and nominal mirror (for a folder of real images)")
+    add_rig_arguments(parser, what="the nominal mirror of the orientation rules; without it and --camera an 8x6 "
+                      "board's 180-degree turn stays unresolved, which the mirror calibration does not mind")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -1016,7 +1186,9 @@ def run(args) -> int:
     message says so); 2 for unusable input or an unwritable DIR/detections.json.
     """
     output_dir(args.dir, files=[DETECTIONS_FILE], what="DIR")
-    doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None)
+    camera, mirror = camera_argument(args), mirror_argument(args)
+    doc, result = _detect_views(args.dir, scene=args.scene, progress=not args.quiet, settings=None, camera=camera,
+                                board=args.board, mirror=mirror)
     corners = sum(v.n_found for v in result.views)
     summary = f"{result.n_found}/{len(result.views)} boards found, {corners} corners"
     for v in result.views:
