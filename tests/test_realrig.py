@@ -239,16 +239,6 @@ def test_opencv_camera_file_gives_the_truths_calibration(distorted_set, referenc
                             reference)
 
 
-def _rational_camera_supported() -> bool:
-    try:
-        Camera(K_QUICK, np.zeros(8), SIZE)
-        return True
-    except ValueError:
-        return False
-
-
-@pytest.mark.xfail(not _rational_camera_supported(), strict=True,
-                   reason="the 8-term camera is another branch's (model); this turns green once it is merged")
 @pytest.mark.parametrize("suffix", [".yml", ".xml", ".json"])
 def test_rational_opencv_camera_file_gives_the_truths_calibration(tmp_path, suffix):
     """The same with the 8-term rational model (k4, k5, k6)."""
@@ -437,8 +427,6 @@ def test_worked_example_up_to_the_report(worked_example):
     assert (root / "twin" / "report.html").is_file()
 
 
-@pytest.mark.xfail("report" not in cli.COMMANDS, strict=True,
-                   reason="'spherecat report' is another branch's (calibfile); this turns green once it is merged")
 def test_worked_example_runs_every_command(worked_example):
     root, codes = worked_example
     assert [codes.get(line) for line in readme_commands()] == [0] * 5, codes
