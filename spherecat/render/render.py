@@ -119,13 +119,15 @@ _TEXELS_MAX = 64
 @dataclass(frozen=True)
 class ViewRender:
     """One rendered view: its index, id, wall time (s), crop (x, y, width, height) in
-    pixels or None (no board in the image), and whether it was kept from an earlier run."""
+    pixels or None (no board in the image, or a direct view: full frame), whether it
+    was kept from an earlier run, and its kind (truth.VIEW or truth.DIRECT)."""
 
     index: int
     id: str
     time_s: float
     crop: tuple[int, int, int, int] | None
     resumed: bool
+    kind: str = truth.VIEW
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ class RenderResult:
     contact_sheet: Path
     background_time_s: float
     time_s: float
+    direct_views: tuple[ViewRender, ...] = ()
 
 
 # ------------------------------------------------------------------- variant, plugins
@@ -403,13 +406,14 @@ def _environment(height: int = 64, width: int = 128) -> np.ndarray:
     return np.repeat(np.repeat(radiance[:, None, None], width, axis=1), 3, axis=2).astype(np.float32)
 
 
-def _board_transform(board, pose, mirror_center: np.ndarray) -> np.ndarray:
+def _board_transform(board, pose, mirror_center: np.ndarray, facing: np.ndarray) -> np.ndarray:
     """4x4 rectangle local [-1, 1]^2 -> world, mm, with the rectangle's normal (the side
-    an area emitter lights) facing the mirror."""
+    an area emitter lights) facing the camera-frame point ``facing`` (the mirror's
+    centre for a mirror view, the camera centre for a direct view)."""
     x0, y0, x1, y1 = rendered_outline(board)
     R, t = pose.R, np.asarray(pose.tvec, dtype=np.float64)
     centre_cam = R @ np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]) + t
-    face = 1.0 if np.dot(R[:, 2], mirror_center - centre_cam) > 0 else -1.0
+    face = 1.0 if np.dot(R[:, 2], facing - centre_cam) > 0 else -1.0
     local = np.diag([(x1 - x0) / 2, (y1 - y0) / 2, face, 1.0])
     local[:2, 3] = (x0 + x1) / 2, (y0 + y1) / 2
     to_cam = np.eye(4)
@@ -417,18 +421,23 @@ def _board_transform(board, pose, mirror_center: np.ndarray) -> np.ndarray:
     return to_cam @ local
 
 
-def _lamp(scene, pose) -> tuple[np.ndarray, float]:
-    """World position and intensity of the lamp for one view.
+def _lamp(scene, pose, direct: bool = False) -> tuple[np.ndarray, float]:
+    """World position and intensity of the lamp for one view: ``LAMP_AT`` of the way
+    from the board centre to its reflection point (to the camera centre for a direct
+    view, where the lamp stands beside the camera as it would for a calibration shot).
 
     The intensity puts the brightest lamp irradiance on the board at LAMP_IRRADIANCE,
     so that no view saturates near the lamp and none is left dim.
     """
     board, mirror = scene.board, scene.mirror
     centre = pose.transform(board.center)
-    reflection = np.asarray(scene.rig.project(centre).reflection, dtype=np.float64)
-    if not np.all(np.isfinite(reflection)):
-        reflection = mirror.center + mirror.radius * (centre - mirror.center) / np.linalg.norm(centre - mirror.center)
-    position = centre + LAMP_AT * (reflection - centre)
+    if direct:
+        target = np.zeros(3)
+    else:
+        target = np.asarray(scene.rig.project(centre).reflection, dtype=np.float64)
+        if not np.all(np.isfinite(target)):
+            target = mirror.center + mirror.radius * (centre - mirror.center) / np.linalg.norm(centre - mirror.center)
+    position = centre + LAMP_AT * (target - centre)
     points = pose.transform(board_samples(board, 9))
     to_lamp = position - points
     distance = np.linalg.norm(to_lamp, axis=-1)
@@ -437,12 +446,19 @@ def _lamp(scene, pose) -> tuple[np.ndarray, float]:
 
 
 def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int, int] | None = None,
-               integrator: bool = True) -> dict:
+               integrator: bool = True, direct: bool = False) -> dict:
     """The Mitsuba scene dictionary of one view (see the module docstring).
 
     ``crop`` is the film crop window (x, y, width, height) or None for the full frame.
     ``pose`` None leaves the board (and its lamp) out: the background of every view.
     With ``integrator=False`` the scene is only geometry and sensor, for ray queries.
+    ``direct`` makes it a direct view: the board faces (and its lamp stands towards)
+    the camera, and the mirror is left out unless ``scene.direct.mirror`` is "present".
+    A direct view has no environment: the board is lit by its lamp alone, in a dark
+    room. With both emitters, ``direct``'s one emitter sample picks the lamp or the
+    environment at random, and that choice was nearly all of a view's noise (paper
+    scene, pixel noise over the board: 78 DN at 1 spp, 5.5 at 16, 1.4 at 64, against
+    0.29 DN of 8-bit quantisation); a point lamp alone is sampled exactly.
     """
     import mitsuba as mi
 
@@ -473,21 +489,23 @@ def scene_dict(scene, pose, *, variant: str, spp: int, crop: tuple[int, int, int
     sensor.update(film=film, sampler=sampler)
 
     mirror_bsdf = {"type": "conductor", "material": "Al" if settings.mirror == "aluminium" else "none"}
-    out = {"type": "scene", "sensor": sensor,
-           "mirror": {"type": "sphere", "radius": float(mirror.radius), "bsdf": mirror_bsdf}}
-    if not settings.board_emitter:
+    out = {"type": "scene", "sensor": sensor}
+    if not direct or scene.direct.mirror == "present":
+        out["mirror"] = {"type": "sphere", "radius": float(mirror.radius), "bsdf": mirror_bsdf}
+    if not settings.board_emitter and not direct:
         out["environment"] = {"type": "envmap", "bitmap": mi.Bitmap(_environment())}
     if pose is not None:
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(board_texture(board)), "filter_type": "nearest",
                    "raw": True, "wrap_mode": "clamp"}
         board_shape = {"type": "rectangle",
-                       "to_world": mi.ScalarTransform4f(_board_transform(board, pose, center).tolist())}
+                       "to_world": mi.ScalarTransform4f(
+                           _board_transform(board, pose, center, np.zeros(3) if direct else center).tolist())}
         if settings.board_emitter:
             board_shape["bsdf"] = {"type": "diffuse", "reflectance": 0.0}
             board_shape["emitter"] = {"type": "area", "radiance": texture}
         else:
             board_shape["bsdf"] = {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": texture}}
-            lamp_position, intensity = _lamp(scene, pose)
+            lamp_position, intensity = _lamp(scene, pose, direct)
             out["lamp"] = {"type": "point", "position": lamp_position.tolist(),
                            "intensity": {"type": "rgb", "value": [intensity] * 3}}
         out["board"] = board_shape
@@ -594,6 +612,24 @@ def render_view(scene, index: int, *, variant: str,
     return image, crop
 
 
+def render_direct(scene, index: int, *, variant: str) -> np.ndarray:
+    """Render direct view ``index`` (``scene.direct_poses``): (H, W, C) float32 linear
+    image of the whole frame at ``scene.direct.spp``, the board facing the camera (see
+    :func:`scene_dict` with ``direct``). The board fills much of the frame, so it is
+    not cropped; Mitsuba's random stream is 2 index + 1 (the odd streams, unused by the
+    mirror views). Bit-reproducible as :func:`render_view`."""
+    import mitsuba as mi
+
+    spp = scene.direct.spp
+    mi_scene = mi.load_dict(scene_dict(scene, scene.direct_poses[index], variant=variant, spp=spp, direct=True))
+    return _render(mi_scene, scene, spp, 2 * index + 1)
+
+
+#: Sensor-noise stream of direct view i: view index DIRECT_NOISE_STREAM + i, beyond
+#: any mirror view's (at most MAX_VIEWS).
+DIRECT_NOISE_STREAM = 2**32
+
+
 #: The source files whose code decides a view's pixels (scene content, plugins,
 #: sampling, the camera's sensor model); their bytes enter every view's cache key.
 SOURCES = (Path(__file__), Path(__file__).with_name("sensor.py"))
@@ -618,7 +654,7 @@ def _versions(variant: str) -> dict:
     return versions
 
 
-def view_hash(scene, index: int, variant: str) -> str:
+def view_hash(scene, index: int, variant: str, kind: str = truth.VIEW) -> str:
     """The render cache key of view ``index``: a hash of everything that decides its
     pixels, so a finished view is kept exactly when rendering it again would give the
     same files.
@@ -629,19 +665,28 @@ def view_hash(scene, index: int, variant: str) -> str:
       window and the lamp (so a change in the model that moves them counts too);
     - the variant and the versions of spherecat, Mitsuba, Dr.Jit and libLLVM;
     - the bytes of the renderer's and the sensor model's source (:data:`SOURCES`).
+
+    A direct view (``kind`` truth.DIRECT) is keyed on the same, with its own pose,
+    ``[direct]``'s spp and mirror instead of ``render.spp``, no crop, and its lamp.
     """
-    cam, mirror, board, pose = scene.camera, scene.mirror, scene.board, scene.poses[index]
-    lamp = None if scene.render.board_emitter else _lamp(scene, pose)
-    content = {
+    direct = kind == truth.DIRECT
+    cam, mirror, board = scene.camera, scene.mirror, scene.board
+    pose = scene.direct_poses[index] if direct else scene.poses[index]
+    lamp = None if scene.render.board_emitter else _lamp(scene, pose, direct)
+    content = {"kind": kind} if direct else {}
+    content.update({
         "camera": [cam.K.tolist(), cam.dist.tolist(), cam.width, cam.height],
         "mirror": [mirror.center.tolist(), mirror.radius],
         "board": [board.cols, board.rows, board.square, board.border],
         "pose": [pose.rvec.tolist(), pose.tvec.tolist()], "seed": scene.seed, "index": index,
         "render": dataclasses.asdict(scene.render), "sensor": dataclasses.asdict(scene.sensor),
-        "crop": board_footprint(scene.rig, board, pose, scene.render.margin_px),
+        "crop": None if direct else board_footprint(scene.rig, board, pose, scene.render.margin_px),
         "lamp": None if lamp is None else [lamp[0].tolist(), lamp[1]],
         "variant": variant, "versions": _versions(variant), "source": _source_digest(),
-    }
+    })
+    if direct:
+        content["render"] = {k: v for k, v in content["render"].items() if k not in ("spp", "margin_px")}
+        content["direct"] = {"spp": scene.direct.spp, "mirror": scene.direct.mirror}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
@@ -660,13 +705,14 @@ def _decodes(path: Path, shape: tuple[int, int]) -> bool:
     return image.shape[:2] == shape
 
 
-def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int]) -> tuple[dict | None, str | None]:
+def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int],
+                 kind: str = truth.VIEW) -> tuple[dict | None, str | None]:
     """(record, None) when view ``index`` is finished and intact in ``out_dir``: its
     record matches ``digest`` and each of its files has the recorded size and
     SHA-256 and decodes to an image of ``shape``. Otherwise (None, why), where why is
     None when there is nothing of the view yet."""
     try:
-        record = json.loads((out_dir / truth.record_name(index)).read_text(encoding="utf-8"))
+        record = json.loads((out_dir / truth.record_name(index, kind)).read_text(encoding="utf-8"))
     except FileNotFoundError:
         return None, None
     except (OSError, ValueError):
@@ -674,7 +720,7 @@ def _kept_record(out_dir: Path, index: int, digest: str, shape: tuple[int, int])
     if not isinstance(record, dict) or record.get("hash") != digest:
         return None, "its record is from other settings or other code"
     files = record.get("files")
-    for name in (truth.image_name(index), truth.exr_name(index)):
+    for name in (truth.image_name(index, kind), truth.exr_name(index, kind)):
         problem = _file_problem(out_dir / name, files.get(name) if isinstance(files, dict) else None, shape)
         if problem is not None:
             return None, f"{name} {problem}"
@@ -720,12 +766,59 @@ def contact_sheet(images: list[np.ndarray], labels: list[str], tile_width: int =
     return sheet
 
 
-def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderResult:
-    """Render ``scene``'s views into ``out_dir`` (created if needed), resuming.
+def _keep_or_render(scene, out_dir: Path, kind: str, i: int, variant: str, background, progress: bool) -> ViewRender:
+    """View ``i`` of ``kind``: kept when its record matches its cache key and its files
+    are intact (one line on stderr saying why when something of it was there but is
+    not kept), rendered otherwise. ``background()`` gives the board-free frame of the
+    mirror views (rendered once, on first call)."""
+    vid, shape = truth.view_id(i, kind), (scene.camera.height, scene.camera.width)
+    digest = view_hash(scene, i, variant, kind)
+    record, why = _kept_record(out_dir, i, digest, shape, kind)
+    if why is not None:
+        tqdm.write(f"{vid}: rendering again: {why}", file=sys.stderr)
+    if record is not None:
+        if progress:
+            tqdm.write(f"{vid}: kept from an earlier run", file=sys.stderr)
+        crop = tuple(record["crop"]) if record.get("crop") else None
+        return ViewRender(i, vid, float(record["time_s"]), crop, True, kind)
+    direct = kind == truth.DIRECT
+    frame = None if direct else background()
+    t0 = time.perf_counter()
+    if direct:
+        image, crop, spp = render_direct(scene, i, variant=variant), None, scene.direct.spp
+        noise = view_rng(scene.seed, DIRECT_NOISE_STREAM + i)
+    else:
+        image, crop = render_view(scene, i, variant=variant, background=frame)
+        spp, noise = scene.render.spp, view_rng(scene.seed, i)
+    dn = apply_sensor(image, scene.sensor, noise)
+    files = {path.name: _file_record(path) for path in (write_exr(out_dir / truth.exr_name(i, kind), image),
+                                                        write_png(out_dir / truth.image_name(i, kind), dn))}
+    elapsed = time.perf_counter() - t0
+    atomic.write_json(out_dir / truth.record_name(i, kind), {
+        "id": vid, "hash": digest, "files": files, "time_s": elapsed, "crop": crop,
+        "spp": spp, "passes": sample_passes(spp), "variant": variant})
+    if progress:
+        where = ("full frame" if direct else "no board in the image" if crop is None
+                 else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})")
+        tqdm.write(f"{vid}: {elapsed:.1f} s, {where}, {spp} spp", file=sys.stderr)
+    return ViewRender(i, vid, elapsed, crop, False, kind)
 
-    ``views`` selects view indices (default: all); truth.json and the contact sheet then
-    cover the selected views. A view whose record matches its cache key
-    (:func:`view_hash`) and whose PNG and EXR are intact is kept; any other view is
+
+def _selected(selection, n: int, what: str) -> list[int]:
+    indices = list(range(n)) if selection is None else [int(i) for i in selection]
+    for i in indices:
+        if not 0 <= i < n:
+            raise ValueError(f"{what}: index {i} is out of range for {n} {what.replace('_', ' ')}")
+    return indices
+
+
+def render_scene(scene, out_dir, progress: bool = True, views=None, direct_views=None) -> RenderResult:
+    """Render ``scene``'s views and direct views into ``out_dir`` (created if needed),
+    resuming.
+
+    ``views`` and ``direct_views`` select indices (default: all); truth.json and the
+    contact sheet then cover the selected ones. A view whose record matches its cache
+    key (:func:`view_hash`) and whose PNG and EXR are intact is kept; any other view is
     rendered, with one line on stderr saying why when something of it was there
     (progress or not). Temporary files left by a killed run are removed. With
     ``progress``, a tqdm bar and one line per view (time, crop) go to stderr. One run
@@ -734,63 +827,46 @@ def render_scene(scene, out_dir, progress: bool = True, views=None) -> RenderRes
     start = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    indices = list(range(len(scene.poses))) if views is None else [int(i) for i in views]
-    for i in indices:
-        if not 0 <= i < len(scene.poses):
-            raise ValueError(f"views: index {i} is out of range for {len(scene.poses)} views")
+    jobs = ([(truth.VIEW, i) for i in _selected(views, len(scene.poses), "views")]
+            + [(truth.DIRECT, i) for i in _selected(direct_views, len(scene.direct_poses), "direct_views")])
     variant = use_variant(scene.render.variant)
     # temporary files of a killed run (see spherecat.io.atomic); one run per folder at a time
-    for pattern in (".view_*.tmp", f".{truth.TRUTH_FILE}.*.tmp", f".{truth.CONTACT_SHEET}.*.tmp"):
+    for pattern in (".view_*.tmp", ".direct_*.tmp", f".{truth.TRUTH_FILE}.*.tmp", f".{truth.CONTACT_SHEET}.*.tmp"):
         for stale in out_dir.glob(pattern):
             stale.unlink(missing_ok=True)
 
-    done: list[ViewRender] = []
-    background, background_time = None, 0.0
-    bar = tqdm(indices, desc=f"render {scene.name}", unit="view", disable=not progress, file=sys.stderr)
-    shape = (scene.camera.height, scene.camera.width)
-    for i in bar:
-        digest = view_hash(scene, i, variant)
-        record, why = _kept_record(out_dir, i, digest, shape)
-        if why is not None:
-            tqdm.write(f"{truth.view_id(i)}: rendering again: {why}", file=sys.stderr)
-        if record is not None:
-            crop = tuple(record["crop"]) if record.get("crop") else None
-            done.append(ViewRender(i, truth.view_id(i), float(record["time_s"]), crop, True))
-            if progress:
-                tqdm.write(f"{truth.view_id(i)}: kept from an earlier run", file=sys.stderr)
-            continue
-        if background is None:
+    frame: dict[str, object] = {}
+
+    def background() -> np.ndarray:
+        if "image" not in frame:
             t0 = time.perf_counter()
-            background = render_background(scene, variant=variant)
-            background_time = time.perf_counter() - t0
+            frame["image"] = render_background(scene, variant=variant)
+            frame["time"] = time.perf_counter() - t0
             if progress:
-                tqdm.write(f"background (the scene without the board): {background_time:.1f} s, "
+                tqdm.write(f"background (the scene without the board): {frame['time']:.1f} s, "
                            f"{scene.render.spp} spp", file=sys.stderr)
-        t0 = time.perf_counter()
-        image, crop = render_view(scene, i, variant=variant, background=background)
-        dn = apply_sensor(image, scene.sensor, view_rng(scene.seed, i))
-        files = {path.name: _file_record(path) for path in (write_exr(out_dir / truth.exr_name(i), image),
-                                                            write_png(out_dir / truth.image_name(i), dn))}
-        elapsed = time.perf_counter() - t0
-        atomic.write_json(out_dir / truth.record_name(i), {
-            "id": truth.view_id(i), "hash": digest, "files": files, "time_s": elapsed, "crop": crop,
-            "spp": scene.render.spp, "passes": sample_passes(scene.render.spp), "variant": variant})
-        done.append(ViewRender(i, truth.view_id(i), elapsed, crop, False))
-        if progress:
-            where = "no board in the image" if crop is None else f"crop {crop[2]}x{crop[3]} at ({crop[0]}, {crop[1]})"
-            tqdm.write(f"{truth.view_id(i)}: {elapsed:.1f} s, {where}, {scene.render.spp} spp", file=sys.stderr)
+        return frame["image"]
+
+    bar = tqdm(jobs, desc=f"render {scene.name}", unit="view", disable=not progress, file=sys.stderr)
+    done = [_keep_or_render(scene, out_dir, kind, i, variant, background, progress) for kind, i in bar]
     bar.close()
 
-    images = [read_png(out_dir / truth.image_name(v.index)) for v in done]
+    images = [read_png(out_dir / truth.image_name(v.index, v.kind)) for v in done]
     sheet_path = write_png(out_dir / truth.CONTACT_SHEET, contact_sheet(images, [v.id for v in done]))
+    mirror_views = [v for v in done if v.kind == truth.VIEW]
+    direct = [v for v in done if v.kind == truth.DIRECT]
     view_truths = [dataclasses.replace(truth.view_truth(scene.rig, scene.board, scene.poses[v.index], v.index),
-                                       render_time_s=v.time_s) for v in done]
-    truth_path = truth.write_truth(out_dir, scene, view_truths, variant=variant)
+                                       render_time_s=v.time_s) for v in mirror_views]
+    hiding = scene.mirror if scene.direct.mirror == "present" else None
+    direct_truths = [dataclasses.replace(truth.direct_truth(scene.camera, scene.board, scene.direct_poses[v.index],
+                                                            v.index, hiding), render_time_s=v.time_s) for v in direct]
+    truth_path = truth.write_truth(out_dir, scene, view_truths, variant=variant, direct_views=direct_truths)
     total = time.perf_counter() - start
     if progress:
-        print(f"rendered {len(done)} views of {scene.name} into {out_dir} in {total:.1f} s ({variant})",
-              file=sys.stderr)
-    return RenderResult(out_dir, variant, tuple(done), truth_path, sheet_path, background_time, total)
+        print(f"rendered {len(mirror_views)} views and {len(direct)} direct views of {scene.name} into {out_dir}"
+              f" in {total:.1f} s ({variant})", file=sys.stderr)
+    return RenderResult(out_dir, variant, tuple(mirror_views), truth_path, sheet_path, float(frame.get("time", 0.0)),
+                        total, tuple(direct))
 
 
 # -------------------------------------------------------------------------------- CLI
@@ -803,7 +879,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spp", type=int, default=None, help="samples per pixel (overrides render.spp)")
     parser.add_argument("--variant", default=None,
                         help='Mitsuba variant (overrides render.variant; "auto" picks llvm_ad_rgb when it can)')
-    parser.add_argument("--views", type=int, nargs="+", default=None, metavar="I", help="render only these views")
+    parser.add_argument("--views", type=int, nargs="+", default=None, metavar="I",
+                        help="render only these mirror views (and no direct views)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or per-view lines")
 
 
@@ -824,12 +901,14 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise ValueError(f"--views: {bad[0]} is not a view of {args.scene} (0..{len(scene.poses) - 1})")
     names = (truth.image_name, truth.exr_name, truth.record_name)
-    per_view = [name(i) for i in range(len(scene.poses)) for name in names]
+    per_view = [name(i, kind) for kind, n in ((truth.VIEW, len(scene.poses)), (truth.DIRECT, len(scene.direct_poses)))
+                for i in range(n) for name in names]
     output_dir(args.out, files=[truth.TRUTH_FILE, truth.CONTACT_SHEET, *per_view], inputs=[args.scene])
     try:
         use_variant(scene.render.variant)
     except ImportError as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ValueError(f"{args.scene}: render.variant: cannot use {scene.render.variant!r}: {reason}") from None
-    render_scene(scene, args.out, progress=not args.quiet, views=args.views)
+    render_scene(scene, args.out, progress=not args.quiet, views=args.views,
+                 direct_views=None if args.views is None else [])
     return 0

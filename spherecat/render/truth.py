@@ -10,7 +10,9 @@ A rendered set DIR holds, per view i (id ``view_{i:03d}``)::
                     view is finished when the key matches and both images have the
                     recorded size and hash and decode
 
-and, for the whole set, ``contact_sheet.png`` and ``truth.json``, written after all
+and the same per direct view i (id ``direct_{i:03d}``: the board seen by the camera
+itself, the mirror removed unless the scene's ``direct.mirror`` is "present"), and,
+for the whole set, ``contact_sheet.png`` and ``truth.json``, written after all
 views. truth.json::
 
     {"scene": name, "scene_file": path or null, "seed": int,
@@ -21,13 +23,19 @@ views. truth.json::
      "views": [{"id": "view_000", "image": "view_000.png", "exr": "view_000.exr",
                 "rvec": [..], "tvec": [..], "corners_cam": [[x, y, z], ..],
                 "corners_px": [[u, v] or null, ..], "visible": [bool, ..],
-                "render_time_s": t}, ..]}
+                "render_time_s": t}, ..],
+     "direct": {"count": n, "distance": [near, far], "max_tilt_deg": a, "spp": s, "mirror": m},
+     "direct_views": [same fields as a view, ids "direct_000", ..]}
 
 Units: mm, camera frame (OpenCV); pixels in OpenCV's convention (centres at integers).
 ``corners_cam`` are the board's inner corners in the camera frame, in board order
 (k = j*cols + i); ``corners_px`` is the model's forward projection of them (null where
 it has none); ``visible`` is status VISIBLE, inside the image and not hidden by the
-board itself (see :func:`view_truth`); a hidden corner keeps its pixel.
+board itself (see :func:`view_truth`); a hidden corner keeps its pixel. A direct view
+has the same fields, with ``corners_px`` the camera's own projection (no mirror on the
+path) and ``visible`` as :func:`direct_truth` says. ``direct_views`` may be absent (a
+set rendered before direct views existed): it reads as none. View ids are unique across
+``views`` and ``direct_views``.
 """
 
 from __future__ import annotations
@@ -49,30 +57,34 @@ from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.model.poses import Pose
 from spherecat.scene.scenefile import name_problem
-from spherecat.scene.posegen import board_blocks_reflection
+from spherecat.scene.posegen import board_blocks_reflection, hidden_by_mirror
 
 TRUTH_FILE = "truth.json"
 CONTACT_SHEET = "contact_sheet.png"
 
 
-def view_id(index: int) -> str:
-    """``view_000`` for index 0."""
-    return f"view_{int(index):03d}"
+#: The two kinds of view: in the mirror, and of the board seen directly by the camera.
+VIEW, DIRECT = "view", "direct"
 
 
-def image_name(index: int) -> str:
+def view_id(index: int, kind: str = VIEW) -> str:
+    """``view_000`` for index 0 (``direct_000`` for a direct view)."""
+    return f"{kind}_{int(index):03d}"
+
+
+def image_name(index: int, kind: str = VIEW) -> str:
     """File name of view ``index``'s camera-model PNG."""
-    return f"{view_id(index)}.png"
+    return f"{view_id(index, kind)}.png"
 
 
-def exr_name(index: int) -> str:
+def exr_name(index: int, kind: str = VIEW) -> str:
     """File name of view ``index``'s linear EXR."""
-    return f"{view_id(index)}.exr"
+    return f"{view_id(index, kind)}.exr"
 
 
-def record_name(index: int) -> str:
+def record_name(index: int, kind: str = VIEW) -> str:
     """File name of view ``index``'s record (the resume sidecar), written last."""
-    return f"{view_id(index)}.json"
+    return f"{view_id(index, kind)}.json"
 
 
 @dataclass(frozen=True)
@@ -108,6 +120,7 @@ class Truth:
     board: Board
     views: tuple[ViewTruth, ...]
     data: dict
+    direct_views: tuple[ViewTruth, ...] = ()
 
     @property
     def rig(self) -> Rig:
@@ -136,12 +149,37 @@ def view_truth(rig, board: Board, pose: Pose, index: int) -> ViewTruth:
     )
 
 
+def direct_truth(camera: Camera, board: Board, pose: Pose, index: int, mirror: SphericalMirror | None = None
+                 ) -> ViewTruth:
+    """Ground truth of direct view ``index``: the corners seen by the camera alone,
+    ``corners_px = camera.project(corners_cam)`` (NaN behind the camera), visible where
+    the lens images the corner one-to-one (``Camera.in_domain``: in front of the camera),
+    it is inside the image, and, with ``mirror`` (a mirror left in place), its line of
+    sight misses the mirror's ball (:func:`spherecat.scene.posegen.hidden_by_mirror`)."""
+    corners_cam = pose.transform(board.points)
+    pixels = camera.project(corners_cam)
+    visible = camera.in_domain(corners_cam) & camera.in_image(pixels)
+    if mirror is not None:
+        visible &= ~hidden_by_mirror(mirror, corners_cam)
+    return ViewTruth(id=view_id(index, DIRECT), image=image_name(index, DIRECT),
+                     rvec=np.asarray(pose.rvec, dtype=np.float64), tvec=np.asarray(pose.tvec, dtype=np.float64),
+                     corners_cam=np.asarray(corners_cam, dtype=np.float64),
+                     corners_px=np.asarray(pixels, dtype=np.float64), visible=visible)
+
+
 def _settings(obj) -> dict:
     return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(vars(obj))
 
 
-def truth_dict(scene, views: list[ViewTruth], *, variant: str) -> dict:
-    """The truth.json content for ``scene`` and its rendered ``views``."""
+def _view_entry(v: ViewTruth) -> dict:
+    return {"id": v.id, "image": v.image, "exr": f"{v.id}.exr", "rvec": v.rvec, "tvec": v.tvec,
+            "corners_cam": v.corners_cam,
+            "corners_px": [None if not np.all(np.isfinite(p)) else p for p in v.corners_px],
+            "visible": v.visible, "render_time_s": v.render_time_s}
+
+
+def truth_dict(scene, views: list[ViewTruth], *, variant: str, direct_views: list[ViewTruth] = ()) -> dict:
+    """The truth.json content for ``scene`` and its rendered ``views`` and ``direct_views``."""
     cam = scene.camera
     return {
         "scene": scene.name,
@@ -154,22 +192,17 @@ def truth_dict(scene, views: list[ViewTruth], *, variant: str) -> dict:
         "render": _settings(scene.render),
         "sensor": _settings(scene.sensor),
         "variant": variant,
-        "views": [
-            {
-                "id": v.id, "image": v.image, "exr": f"{v.id}.exr",
-                "rvec": v.rvec, "tvec": v.tvec,
-                "corners_cam": v.corners_cam, "corners_px": [None if not np.all(np.isfinite(p)) else p
-                                                             for p in v.corners_px],
-                "visible": v.visible, "render_time_s": v.render_time_s,
-            }
-            for v in views
-        ],
+        "views": [_view_entry(v) for v in views],
+        "direct": _settings(scene.direct),
+        "direct_views": [_view_entry(v) for v in direct_views],
     }
 
 
-def write_truth(out_dir: str | Path, scene, views: list[ViewTruth], *, variant: str) -> Path:
+def write_truth(out_dir: str | Path, scene, views: list[ViewTruth], *, variant: str,
+                direct_views: list[ViewTruth] = ()) -> Path:
     """Write ``out_dir/truth.json`` atomically; returns its path."""
-    return atomic.write_json(Path(out_dir) / TRUTH_FILE, truth_dict(scene, views, variant=variant))
+    return atomic.write_json(Path(out_dir) / TRUTH_FILE,
+                             truth_dict(scene, views, variant=variant, direct_views=direct_views))
 
 
 class TruthError(ValueError):
@@ -288,11 +321,12 @@ def load_truth(path: str | Path) -> Truth:
     top = _Field(source, "", data)
     camera, mirror, board = _camera(top.get("camera")), _mirror(top.get("mirror")), _board(top.get("board"))
     views = tuple(_view(f, board, path.parent) for f in top.get("views").items())
-    _check_unique_ids(top.get("views"), views)
+    direct_views = tuple(_view(f, board, path.parent) for f in top.get("direct_views", []).items())
+    _check_unique_ids(top, views, direct_views)
     scene_file = top.get("scene_file", None)
     return Truth(scene=top.get("scene", "").string(),
                  scene_file=None if scene_file.value is None else scene_file.string(),
-                 camera=camera, mirror=mirror, board=board, views=views, data=data)
+                 camera=camera, mirror=mirror, board=board, views=views, data=data, direct_views=direct_views)
 
 
 def _no_constant(name: str):
@@ -341,11 +375,15 @@ def _view(f: _Field, board: Board, folder: Path) -> ViewTruth:
     )
 
 
-def _check_unique_ids(f: _Field, views: tuple[ViewTruth, ...]) -> None:
-    where: dict[str, list[int]] = {}
-    for i, v in enumerate(views):
-        where.setdefault(v.id, []).append(i)
+def _check_unique_ids(top: _Field, views: tuple[ViewTruth, ...], direct_views: tuple[ViewTruth, ...]) -> None:
+    """No id twice, across ``views`` and ``direct_views`` together (a view's files are
+    named by its id)."""
+    where: dict[str, list[str]] = {}
+    for key, group in (("views", views), ("direct_views", direct_views)):
+        for i, v in enumerate(group):
+            where.setdefault(v.id, []).append(f"{key}[{i}]")
     twice = {k: idx for k, idx in where.items() if len(idx) > 1}
     if twice:
-        listed = "; ".join(f"{k!r} at " + ", ".join(f"views[{i}]" for i in idx) for k, idx in twice.items())
-        raise f.error(f"view ids must be unique: {listed}")
+        listed = "; ".join(f"{k!r} at " + ", ".join(idx) for k, idx in twice.items())
+        field = "views" if all(i.startswith("views[") for idx in twice.values() for i in idx) else "direct_views"
+        raise top.get(field).error(f"view ids must be unique: {listed}")

@@ -292,22 +292,13 @@ def _failures(m: dict[str, np.ndarray], max_radial: float, min_edge_px: float) -
         }
 
 
-def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Generator,
-                azimuth: tuple[float, float], distance: tuple[float, float],
-                tilt: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """BATCH candidate poses (rvec (B, 3), R (B, 3, 3), t (B, 3)); NaN where the ray misses."""
-    phi = rng.uniform(*azimuth, BATCH)
-    radial = rng.uniform(*TARGET_RADIAL, BATCH)
-    dist = rng.uniform(*distance, BATCH)
-    tau = np.radians(rng.uniform(*tilt, BATCH))
-    psi = rng.uniform(0.0, 2 * np.pi, BATCH)
-    spread = rng.uniform(-1.0, 1.0, BATCH)
-
-    pixels = rig.camera.project(frame.ray(radial, phi))
-    rays = rig.backproject(pixels)
-    S = np.where(np.asarray(rays.valid)[:, None], np.asarray(rays.origin), np.nan)
-    P = np.asarray(rays.direction)
-
+def _orient(P: np.ndarray, tau: np.ndarray, psi: np.ndarray, spread: np.ndarray,
+            finite: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Board rotations (rvec (B, 3), R (B, 3, 3)) whose normal R[:, 2] is the unit
+    direction P (B, 3) tilted by tau (rad) towards azimuth psi (rad) about it, with
+    the board's y axis turned from "down the image" by ``spread`` (in [-1, 1]) times
+    the largest turn allowed (``IN_PLANE_SPREAD_DEG``, capped so that
+    R[1, 1] >= CANONICAL_MIN). NaN where ``finite`` (B,) is False."""
     # A random unit vector w perpendicular to P; tilting P towards w by tau.
     helper = np.where(np.abs(P[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     u1 = _unit(np.cross(P, helper))
@@ -328,11 +319,62 @@ def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Gene
     x = np.cross(y, z)
     R = np.stack([x, y, z], axis=-1)
     # Round-trip through the Rodrigues vector, so the checked pose is the stored one.
-    finite = np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(S), axis=1)
+    finite = finite & np.all(np.isfinite(R), axis=(1, 2))
     rvec = rotvec(np.where(finite[:, None, None], R, np.eye(3)))
-    R = np.where(finite[:, None, None], matrix(rvec), np.nan)
+    return rvec, np.where(finite[:, None, None], matrix(rvec), np.nan)
+
+
+def _candidates(rig: Any, board: Board, frame: _MirrorFrame, rng: np.random.Generator,
+                azimuth: tuple[float, float], distance: tuple[float, float],
+                tilt: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """BATCH candidate poses (rvec (B, 3), R (B, 3, 3), t (B, 3)); NaN where the ray misses."""
+    phi = rng.uniform(*azimuth, BATCH)
+    radial = rng.uniform(*TARGET_RADIAL, BATCH)
+    dist = rng.uniform(*distance, BATCH)
+    tau = np.radians(rng.uniform(*tilt, BATCH))
+    psi = rng.uniform(0.0, 2 * np.pi, BATCH)
+    spread = rng.uniform(-1.0, 1.0, BATCH)
+
+    pixels = rig.camera.project(frame.ray(radial, phi))
+    rays = rig.backproject(pixels)
+    S = np.where(np.asarray(rays.valid)[:, None], np.asarray(rays.origin), np.nan)
+    P = np.asarray(rays.direction)
+
+    rvec, R = _orient(P, tau, psi, spread, np.all(np.isfinite(S), axis=1))
     t = S + dist[:, None] * P - R @ board.center
     return rvec, R, t
+
+
+def _place(draw, failures, what: str) -> Pose:
+    """The first of up to ``MAX_BATCHES`` batches of candidates that meets every
+    constraint. ``draw(batch)`` gives (rvec, R, t) for batch number ``batch``,
+    ``failures(R, t)`` the rejection masks by reason (in documented order); ``what``
+    names the view in the PoseGenerationError, with the most frequent rejection."""
+    rejected: Counter[str] = Counter()
+    for batch in range(MAX_BATCHES):
+        rvec, R, t = draw(batch)
+        bad = np.zeros(len(rvec), dtype=bool)
+        for reason, mask in failures(R, t).items():
+            rejected[reason] += int(np.count_nonzero(mask & ~bad))
+            bad |= mask
+        good = np.flatnonzero(~bad)
+        if good.size:
+            return Pose(rvec[good[0]], t[good[0]])
+    reason, times = rejected.most_common(1)[0]
+    raise PoseGenerationError(f"could not place {what} in {MAX_BATCHES * BATCH} tries;"
+                              f" the most frequent rejection ({times} times): {reason}")
+
+
+def _check_arguments(count: Any, least: int, distance: Any, max_tilt_deg: float) -> tuple[float, float]:
+    """(near, far) after checking a generator's arguments; ValueError names the bad one."""
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < least:
+        raise ValueError(f"count: must be an integer >= {least}, got {count!r}")
+    near, far = (float(d) for d in distance)
+    if not (0 < near <= far and math.isfinite(far)):
+        raise ValueError(f"distance: expected (near, far) with 0 < near <= far, got {distance!r}")
+    if not 0 <= max_tilt_deg < 90:
+        raise ValueError(f"max_tilt_deg: must be in [0, 90), got {max_tilt_deg!r}")
+    return near, far
 
 
 def generate_poses(
@@ -354,13 +396,7 @@ def generate_poses(
     Raises ValueError for bad arguments and PoseGenerationError when a view cannot be
     placed within ``MAX_BATCHES * BATCH`` candidates.
     """
-    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count: must be an integer >= 1, got {count!r}")
-    near, far = (float(d) for d in distance)
-    if not (0 < near <= far and math.isfinite(far)):
-        raise ValueError(f"distance: expected (near, far) with 0 < near <= far, got {distance!r}")
-    if not 0 <= max_tilt_deg < 90:
-        raise ValueError(f"max_tilt_deg: must be in [0, 90), got {max_tilt_deg!r}")
+    near, far = _check_arguments(count, 1, distance, max_tilt_deg)
 
     rng = np.random.default_rng(seed)
     frame = _MirrorFrame(rig.mirror)
@@ -371,32 +407,150 @@ def generate_poses(
     poses = []
     for k in range(count):
         azimuth = (offset + k * sector, offset + (k + 1) * sector)
-        d_step = (far - near) / count
-        d_stratum = (near + d_strata[k] * d_step, near + (d_strata[k] + 1) * d_step)
-        t_step = max_tilt_deg / count
-        t_stratum = (tilt_strata[k] * t_step, (tilt_strata[k] + 1) * t_step)
-        rejected: Counter[str] = Counter()
-        for batch in range(MAX_BATCHES):
-            strict = batch < STRATIFIED_BATCHES
-            rvec, R, t = _candidates(
-                rig, board, frame, rng, azimuth,
-                d_stratum if strict else (near, far),
-                t_stratum if strict else (0.0, max_tilt_deg),
-            )
-            failures = _failures(_metrics(rig, board, R, t), max_radial, min_edge_px)
-            bad = np.zeros(BATCH, dtype=bool)
-            for reason, mask in failures.items():
-                rejected[reason] += int(np.count_nonzero(mask & ~bad))
-                bad |= mask
-            good = np.flatnonzero(~bad)
-            if good.size:
-                poses.append(Pose(rvec[good[0]], t[good[0]]))
-                break
-        else:
-            reason, times = rejected.most_common(1)[0]
-            raise PoseGenerationError(
-                f"could not place view {k + 1} of {count} (azimuth {np.degrees(azimuth[0]):.0f}-"
-                f"{np.degrees(azimuth[1]):.0f} deg around the mirror) in {MAX_BATCHES * BATCH} tries;"
-                f" the most frequent rejection ({times} times): {reason}"
-            )
+        d_stratum = _stratum(near, far, d_strata[k], count)
+        t_stratum = _stratum(0.0, max_tilt_deg, tilt_strata[k], count)
+        poses.append(_place(
+            lambda batch: _candidates(rig, board, frame, rng, azimuth,
+                                      d_stratum if batch < STRATIFIED_BATCHES else (near, far),
+                                      t_stratum if batch < STRATIFIED_BATCHES else (0.0, max_tilt_deg)),
+            lambda R, t: _failures(_metrics(rig, board, R, t), max_radial, min_edge_px),
+            f"view {k + 1} of {count} (azimuth {np.degrees(azimuth[0]):.0f}-"
+            f"{np.degrees(azimuth[1]):.0f} deg around the mirror)"))
     return poses
+
+
+# ------------------------------------------------------------------------ direct views
+
+#: The direct views' random stream, a child of the scene seed of its own: adding or
+#: changing direct views leaves the mirror views' poses as they were.
+DIRECT_STREAM = 0xD1EC7
+
+
+def hidden_by_mirror(mirror: Any, points: Any) -> np.ndarray:
+    """(...,) bool: True where the line of sight from the camera centre (the origin)
+    to a point (..., 3), camera frame, mm, meets the mirror's ball (closed): the point
+    of the segment nearest the centre c, ``s X`` with ``s = clip(X·c / |X|², 0, 1)``,
+    lies within the radius. A point inside the ball is hidden too."""
+    X = np.asarray(points, dtype=np.float64)
+    c = np.asarray(mirror.center, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip((X @ c) / np.einsum("...i,...i->...", X, X), 0.0, 1.0)
+    return np.linalg.norm(s[..., None] * X - c, axis=-1) <= float(mirror.radius)
+
+
+def _aim_grid(count: int, size: tuple[int, int]) -> tuple[int, int]:
+    """(columns, rows) of the grid of placement cells: about square cells in the
+    image's aspect, at least ``count`` of them."""
+    cols = max(1, math.ceil(math.sqrt(count * size[0] / size[1])))
+    return cols, math.ceil(count / cols)
+
+
+def _direct_candidates(camera: Any, board: Board, rng: np.random.Generator, cell: tuple[np.ndarray, np.ndarray],
+                       distance: tuple[float, float], tilt: tuple[float, float]):
+    """BATCH candidate direct-view poses (rvec, R, t), placed in the image cell
+    ``cell`` = ((a0, a1), (b0, b1)), fractions of the free room across and down.
+
+    The board is built facing the camera on the principal ray at distance D, tilted
+    by tau, turned as :func:`_orient` does; its image's bounding box then decides the
+    free room (the image, less ``IMAGE_MARGIN_PX``, less the box). The box is moved to
+    fraction (a, b) of that room by turning the whole pose (board and line of sight
+    together) about the camera centre onto the ray of the box's new centre pixel, so
+    distance and tilt against the line of sight stay as drawn.
+    """
+    a, b = rng.uniform(*cell[0], BATCH), rng.uniform(*cell[1], BATCH)
+    D = rng.uniform(*distance, BATCH)
+    tau = np.radians(rng.uniform(*tilt, BATCH))
+    psi = rng.uniform(0.0, 2 * np.pi, BATCH)
+    spread = rng.uniform(-1.0, 1.0, BATCH)
+    K = camera.K
+    axis = _unit(np.asarray(camera.unproject(K[:2, 2])[0], dtype=np.float64))
+    P = np.broadcast_to(axis, (BATCH, 3))
+    rvec, R = _orient(P, tau, psi, spread, np.ones(BATCH, dtype=bool))
+    t = D[:, None] * P - R @ board.center
+    pts = np.einsum("bij,nj->bni", R, np.concatenate([board.points, board.checker_boundary])) + t[:, None, :]
+    pixels = camera.project(pts)
+    lo, hi = pixels.min(axis=1), pixels.max(axis=1)
+    free_lo = -0.5 + IMAGE_MARGIN_PX - lo
+    free_hi = np.array(camera.size) - 0.5 - IMAGE_MARGIN_PX - hi
+    shift = free_lo + np.stack([a, b], axis=-1) * (free_hi - free_lo)
+    centre = camera.unproject(camera.project(D[:, None] * P) + shift)[0]
+    turn = np.cross(P, centre)
+    angle = np.arctan2(np.linalg.norm(turn, axis=-1), np.einsum("bi,bi->b", P, centre))
+    Q = matrix(_unit(turn) * angle[:, None])
+    rvec = rotvec(Q @ R)
+    R = matrix(rvec)
+    t = np.einsum("bij,bj->bi", Q, t)
+    return rvec, R, t
+
+
+def _direct_failures(camera: Any, board: Board, R: np.ndarray, t: np.ndarray, mirror: Any):
+    """Rejection masks (B,) of direct-view candidates, by reason (see
+    :func:`generate_direct_poses`)."""
+    pts = np.einsum("bij,nj->bni", R, np.concatenate([board.points, board.checker_boundary])) + t[:, None, :]
+    pixels = camera.project(pts)
+    width, height = camera.size
+    with np.errstate(invalid="ignore"):
+        u, v = pixels[..., 0], pixels[..., 1]
+        inside = ((u >= -0.5 + IMAGE_MARGIN_PX) & (u <= width - 0.5 - IMAGE_MARGIN_PX)
+                  & (v >= -0.5 + IMAGE_MARGIN_PX) & (v <= height - 0.5 - IMAGE_MARGIN_PX))
+    out = {
+        "corners not all imaged one-to-one by the lens": ~np.all(camera.in_domain(pts), axis=-1),
+        "board not inside the image": ~np.all(inside, axis=-1),
+    }
+    if mirror is not None:
+        out["corners hidden by the mirror"] = np.any(hidden_by_mirror(mirror, pts), axis=-1)
+        gap = _point_polygon_distance(R, t - np.asarray(mirror.center), board.outline)
+        out["board touches the mirror"] = ~(gap > float(mirror.radius) + MIRROR_CLEARANCE_MM)
+    out["not canonical"] = ~(R[:, 1, 1] >= CANONICAL_MIN)
+    return out
+
+
+def generate_direct_poses(camera: Any, board: Board, count: int, seed: int, distance: tuple[float, float],
+                          max_tilt_deg: float, *, mirror: Any = None) -> list[Pose]:
+    """``count`` seeded poses of the board seen directly by ``camera`` (no mirror on
+    the path), as a Bouguet/Zhang calibration set would take them.
+
+    - Facing the camera: the board normal R[:, 2] is the line of sight from the camera
+      centre to the board centre (``board.center``), tilted by up to ``max_tilt_deg``
+      (stratified over the views) about a random axis; printed face (-z) towards the
+      camera. In-plane turn and canonical orientation as for mirror views (:func:`_orient`).
+    - ``distance`` = (near, far), mm, camera centre to board centre, stratified over
+      the views; the scene chooses it so that the board fills a good part of the frame.
+    - Covering the image: the image is split into a grid of about ``count`` cells
+      (:func:`_aim_grid`); each view draws its placement in its own cell (a random
+      permutation), as a fraction of the room the board's image leaves across and down
+      the image, so across the views the boards reach every side and corner.
+    - Every inner corner and every outer square corner images one-to-one
+      (``Camera.in_domain``) and ``IMAGE_MARGIN_PX`` inside the image.
+    - With ``mirror`` (a SphericalMirror that stays in place): no such point's line of
+      sight meets the ball (:func:`hidden_by_mirror`), and the board outline keeps
+      ``MIRROR_CLEARANCE_MM`` from it. Without, the mirror is taken to be removed.
+
+    Random numbers come from ``SeedSequence([seed, DIRECT_STREAM])``, a stream of its
+    own. Raises ValueError for bad arguments and PoseGenerationError naming the view
+    and the most frequent rejection when one cannot be placed.
+    """
+    near, far = _check_arguments(count, 0, distance, max_tilt_deg)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), DIRECT_STREAM]))
+    cols, rows = _aim_grid(max(count, 1), camera.size)
+    cells = rng.permutation(cols * rows)[:count]
+    d_strata, tilt_strata = rng.permutation(count), rng.permutation(count)
+    poses = []
+    for k in range(count):
+        col, row = divmod(int(cells[k]), rows)
+        cell = ((col / cols, (col + 1) / cols), (row / rows, (row + 1) / rows))
+        d_stratum = _stratum(near, far, d_strata[k], count)
+        t_stratum = _stratum(0.0, max_tilt_deg, tilt_strata[k], count)
+        poses.append(_place(
+            lambda batch: _direct_candidates(camera, board, rng, cell,
+                                             d_stratum if batch < STRATIFIED_BATCHES else (near, far),
+                                             t_stratum if batch < STRATIFIED_BATCHES else (0.0, max_tilt_deg)),
+            lambda R, t: _direct_failures(camera, board, R, t, mirror),
+            f"direct view {k + 1} of {count} (image cell {col + 1} of {cols} across, {row + 1} of {rows} down)"))
+    return poses
+
+
+def _stratum(low: float, high: float, index: int, count: int) -> tuple[float, float]:
+    """The ``index``-th of ``count`` equal parts of [low, high]."""
+    step = (high - low) / count
+    return low + index * step, low + (index + 1) * step

@@ -69,6 +69,23 @@ are part of the schema; each says why it is where it is::
     max_tilt_deg                     # (45.0) in [0, 80]
     [[views.pose]]                   # optional explicit poses: rvec, tvec (3 numbers each),
                                      #   at most 1000 (as count)
+    [direct]                         # views of the board seen by the camera itself, for
+                                     #   the intrinsics (spherecat.scene.posegen.
+                                     #   generate_direct_poses); rendered as direct_000.png ...
+    count                            # (0) int in [0, 1000], as views.count
+    distance                         # [near, far] camera centre to board centre, mm,
+                                     #   0 < near <= far <= 1e5; required when count > 0
+                                     #   (it decides how much of the frame the board fills)
+    max_tilt_deg                     # (30.0) in [0, 80], board normal away from the line
+                                     #   of sight to the board centre
+    spp                              # (DIRECT_SPP) int in [1, 65536], and width * height *
+                                     #   spp <= 2**31 (a direct view is one full-frame pass)
+    mirror                           # ("removed") | "present": whether the mirror stays in
+                                     #   place while the direct views are taken. "removed"
+                                     #   (the paper's order: intrinsics first, then the mirror
+                                     #   is mounted) renders no mirror and hides nothing;
+                                     #   "present" renders it, and every pattern corner's line
+                                     #   of sight must miss its ball
     [render]
     spp                              # (256) int in [1, 65536]: corner noise falls as
                                      #   1/sqrt(spp), 0.003 px at 256 spp, 2e-4 px at 65536,
@@ -107,7 +124,8 @@ from spherecat.model.project import Status
 from spherecat.model.rig import Rig
 from spherecat.scene.board import Board
 from spherecat.model.poses import Pose
-from spherecat.scene.posegen import PoseGenerationError, board_blocks_reflection, generate_poses
+from spherecat.scene.posegen import (PoseGenerationError, board_blocks_reflection, generate_direct_poses,
+                                     generate_poses)
 
 
 class SceneError(ValueError):
@@ -164,6 +182,23 @@ class ViewSettings:
 
 
 @dataclass(frozen=True)
+class DirectSettings:
+    """The ``[direct]`` table: ``count`` direct views (0: none), their distance range
+    (camera centre to board centre, mm; None when there are none), largest tilt
+    (degrees), samples per pixel, and whether the mirror stays in place."""
+
+    count: int = 0
+    distance: tuple[float, float] | None = None
+    max_tilt_deg: float = 30.0
+    spp: int = 0
+    mirror: str = "removed"
+
+    def __post_init__(self) -> None:
+        if self.spp == 0:
+            object.__setattr__(self, "spp", DIRECT_SPP)
+
+
+@dataclass(frozen=True)
 class Scene:
     """A validated scene. ``path`` is None for scenes built from a dict; ``source``
     names the origin in messages (the file path, or the ``source`` given).
@@ -183,6 +218,8 @@ class Scene:
     sensor: SensorSettings = field(default_factory=SensorSettings)
     views: ViewSettings = field(default_factory=ViewSettings)
     source: str = "<dict>"
+    direct: DirectSettings = field(default_factory=DirectSettings)
+    direct_poses: tuple[Pose, ...] = ()
 
     @property
     def rig(self) -> Rig:
@@ -191,7 +228,7 @@ class Scene:
 
 
 _KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "seed", "camera", "mirror", "board", "views", "render"),
+    "": ("name", "seed", "camera", "mirror", "board", "views", "render", "direct"),
     "camera": ("width", "height", "fx", "fy", "cx", "cy", "skew", "dist", "sensor"),
     "camera.sensor": (
         "model", "bits", "exposure", "full_well", "shot_noise", "read_noise", "gain",
@@ -202,6 +239,7 @@ _KEYS: dict[str, tuple[str, ...]] = {
     "views": ("count", "distance", "max_tilt_deg", "pose"),
     "views.pose": ("rvec", "tvec"),
     "render": ("spp", "margin_px", "variant", "mirror", "board_emitter"),
+    "direct": ("count", "distance", "max_tilt_deg", "spp", "mirror"),
 }
 
 _REQUIRED = object()
@@ -214,6 +252,8 @@ MAX_CORNERS = 100
 MAX_VIEWS = 1000
 MAX_SPP = 2**16
 MAX_DISTANCE_MM = 1e5
+#: Default samples per pixel of a direct view (measured, see DIRECT_SPP_REASON).
+DIRECT_SPP = 16
 #: Memory of a render (measured with ``ru_maxrss`` on ``spherecat render`` of quick.toml
 #: scaled to 640x480, 1280x960 and 2560x1920, one view, ccd sensor with blur: 248, 335
 #: and 625 MiB, so about 250 MiB plus 86 bytes per image pixel). The Mitsuba pass does
@@ -444,8 +484,10 @@ def _build(data: dict, source: str, path: Path | None) -> Scene:
     render = _render(top.table("render", "render"), camera)
     _check_memory(camera, board, render, top)
     views, poses = _views(views_t, Rig(camera, mirror), board, seed)
+    direct, direct_poses = _direct(top.table("direct", "direct"), camera, mirror, board, seed)
     return Scene(name=name, seed=seed, path=path, camera=camera, mirror=mirror, board=board, poses=poses,
-                 render=render, sensor=sensor, views=views, source=source)
+                 render=render, sensor=sensor, views=views, source=source, direct=direct,
+                 direct_poses=direct_poses)
 
 
 def _camera(t: _Table) -> Camera:
@@ -512,6 +554,31 @@ def _views(t: _Table, rig: Rig, board: Board, seed: int) -> tuple[ViewSettings, 
     except PoseGenerationError as exc:
         raise t.error(None, f"{exc}; try fewer views (views.count), another distance range (views.distance)"
                             " or another board size (board.square)") from None
+
+
+def _direct(t: _Table, camera: Camera, mirror: SphericalMirror, board: Board,
+            seed: int) -> tuple[DirectSettings, tuple[Pose, ...]]:
+    """The ``[direct]`` table and its generated poses (none when count is 0)."""
+    count = t.integer("count", 0, low=0, high=MAX_VIEWS,
+                      why="pose generation, rendering and calibration grow with the number of views")
+    distance = t.vector("distance", 2, _REQUIRED if count else [1.0, 1.0], bound=MAX_DISTANCE_MM, why="100 m")
+    if distance[0] <= 0 or distance[1] < distance[0]:
+        raise t.error("distance", f"expected [near, far] with 0 < near <= far, got {list(distance)}")
+    width, height = camera.size
+    spp = t.integer("spp", DIRECT_SPP, low=1, high=MAX_SPP, why="as render.spp")
+    if width * height * spp > MAX_PASS_SAMPLES:
+        raise t.error("spp", f"width x height x spp = {width * height * spp:.3g} samples in one full-frame pass,"
+                             f" more than 2**31 = {MAX_PASS_SAMPLES:.3g}, where Mitsuba splits the pass (and crashed)")
+    settings = DirectSettings(count=count, distance=tuple(distance) if count else None,
+                              max_tilt_deg=t.number("max_tilt_deg", 30.0, low=0.0, high=80.0, why="degrees"),
+                              spp=spp, mirror=t.string("mirror", "removed", choices=("removed", "present")))
+    try:
+        poses = generate_direct_poses(camera, board, count, seed, tuple(distance), settings.max_tilt_deg,
+                                      mirror=mirror if settings.mirror == "present" else None)
+    except PoseGenerationError as exc:
+        raise t.error(None, f"{exc}; try another distance range (direct.distance), fewer views (direct.count)"
+                            " or direct.mirror = \"removed\"") from None
+    return settings, tuple(poses)
 
 
 def _sensor(t: _Table, camera: Camera) -> SensorSettings:
