@@ -53,6 +53,15 @@ as puts the board's brightest point at ``LAMP_IRRADIANCE``; it leaves a gentle g
 ``render.board_emitter = true`` replaces all that by a board that emits the same
 pattern (facing the mirror) in a black world: the exact geometry reference.
 
+Direct views
+------------
+``[direct]`` views (``scene.direct_poses``) are the board seen by the camera itself, for
+the intrinsics: ``direct_000.png``, ``.exr`` and ``.json``, kept, verified and keyed like
+the mirror views (:func:`view_hash` with kind ``direct``). The mirror is left out unless
+``direct.mirror`` is "present", and so is the environment: the board, lit by its lamp
+(beside the camera), hangs in a dark room. Each is one full-frame pass at ``direct.spp``
+(:func:`render_direct`), since the board fills much of the frame.
+
 Speed
 -----
 Only the board's footprint is rendered per view: the box holding the board's mirror

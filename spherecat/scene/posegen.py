@@ -1,4 +1,7 @@
-"""The seeded generator that places boards around the mirror.
+"""The seeded generators that place boards around the mirror, and in front of the camera.
+
+:func:`generate_poses` places the mirror views (below); :func:`generate_direct_poses`
+the direct views, the board seen by the camera itself, on a random stream of its own.
 
 A board pose (:class:`spherecat.model.poses.Pose`) maps board coordinates to camera
 coordinates, ``X = R P + t``, with ``R`` given as a Rodrigues vector ``rvec`` and ``t``

@@ -78,8 +78,9 @@ are part of the schema; each says why it is where it is::
                                      #   (it decides how much of the frame the board fills)
     max_tilt_deg                     # (30.0) in [0, 80], board normal away from the line
                                      #   of sight to the board centre
-    spp                              # (DIRECT_SPP) int in [1, 65536], and width * height *
-                                     #   spp <= 2**31 (a direct view is one full-frame pass)
+    spp                              # (16, DIRECT_SPP: corner noise 0.016 px, measured)
+                                     #   int in [1, 65536],
+                                     #   and width * height * spp <= 2**31 (one full-frame pass)
     mirror                           # ("removed") | "present": whether the mirror stays in
                                      #   place while the direct views are taken. "removed"
                                      #   (the paper's order: intrinsics first, then the mirror
@@ -252,7 +253,17 @@ MAX_CORNERS = 100
 MAX_VIEWS = 1000
 MAX_SPP = 2**16
 MAX_DISTANCE_MM = 1e5
-#: Default samples per pixel of a direct view (measured, see DIRECT_SPP_REASON).
+#: Default samples per pixel of a direct view. Measured on the paper scene's direct
+#: views 0 and 7 (no environment, lamp only, 1280 x 960; saddle refinement with a 6 px
+#: window at the true corners; two render seeds, or two draws of the sensor's noise):
+#: the render's own corner noise is 0.039 / 0.016 / 0.0054 px per coordinate at
+#: 4 / 16 / 64 spp (falling as 1/sqrt(spp): edge coverage), against 0.0041-0.0048 px
+#: from the paper's 8-bit CCD model (shot and read noise) and 0.0015 px moved by 8-bit
+#: quantisation alone (below which it would take about 800 spp). A full-frame view
+#: costs 25-51 s at 64 spp on the shared 2-core machine (load 7-10), too much for
+#: validate's 5-minute budget with 15 views; 16 spp costs a quarter, and its 0.016 px
+#: (3.6x the CCD's) still leaves the intrinsics target (fx within 0.1 %, 3.4 px) far from
+#: corner-noise-limited (an argument, not yet measured with spherecat intrinsics).
 DIRECT_SPP = 16
 #: Memory of a render (measured with ``ru_maxrss`` on ``spherecat render`` of quick.toml
 #: scaled to 640x480, 1280x960 and 2560x1920, one view, ccd sensor with blur: 248, 335
