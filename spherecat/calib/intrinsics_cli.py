@@ -55,7 +55,7 @@ def direct_views(directory: Path, board: Board | None):
         truth = load_truth(truth_path)
         if board is not None and board != truth.board:
             raise ValueError(f"--board: {board.spec} is not the board of {truth_path} ({truth.board.spec})")
-        views = [(v.id, v.image) for v in getattr(truth, "direct_views", ())]
+        views = [(v.id, v.image) for v in truth.direct_views]
         if not views:
             raise ValueError(f"{truth_path}: direct_views: none; the scene needs a [direct] table with count > 0")
         return truth.board, truth.camera.size, views, str(truth_path)
