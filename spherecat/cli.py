@@ -8,7 +8,9 @@ Mitsuba.
 
 Exit codes: 0 success, 1 the work ran and failed (a fit, a threshold), 2 bad input
 (one line ``spherecat CMD: problem`` on stderr, nothing written), 130 interrupted by
-Ctrl-C (one line; every file is written atomically, so none is left half-written).
+Ctrl-C (one line; every file is written atomically, so none is left half-written),
+141 when the reader of stdout went away (``spherecat calibrate DIR | head -3``):
+128 + SIGPIPE, what a shell reports for a program the signal ended; no traceback.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib
+import os
+import signal
 import sys
 
 # command -> (module, one-line help), in the order of the pipeline.
@@ -31,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 #: Exit status of a run stopped by Ctrl-C: 128 + SIGINT, as shells report it.
 INTERRUPTED = 130
+#: Exit status when stdout is a closed pipe: 128 + SIGPIPE, as shells report it.
+BROKEN_PIPE = 128 + signal.SIGPIPE
 
 
 def command(name: str):
@@ -79,10 +85,17 @@ def main(argv: list[str] | None = None) -> int:
                 module.add_arguments(cmd)
                 cmd.set_defaults(_run=module.run)
         args = parser.parse_args(argv)
-        return int(args._run(args) or 0)
+        status = int(args._run(args) or 0)
+        sys.stdout.flush()  # inside the try: a closed pipe raises here, not at exit
+        return status
     except KeyboardInterrupt:
         print(f"spherecat{' ' + chosen if chosen else ''}: interrupted", file=sys.stderr)
         return INTERRUPTED
+    except BrokenPipeError:
+        # Python docs, "Note on SIGPIPE": point stdout at devnull so that the flush at
+        # exit does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -826,6 +826,8 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
         camera, nominal, board = truth.camera, truth.mirror, truth.board
         camera_source = f"ground truth {directory / 'truth.json'}: camera"
     det = load_detections(directory)
+    if scene is None:
+        _check_known_views(det, truth, directory / "truth.json")
     if (det.board.cols, det.board.rows, det.board.square) != (board.cols, board.rows, board.square):
         raise ValueError(f"{det.path}: board: {det.board.cols}x{det.board.rows} ({det.board.square} mm) does not match "
                          f"the camera's source ({board.cols}x{board.rows}, {board.square} mm)")
@@ -843,6 +845,15 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
     result.camera_source = camera_source + (" (refined here: " + ", ".join(result.refined_intrinsics) + ")"
                                             if result.refined_intrinsics else "")
     return result
+
+
+def _check_known_views(det, truth, truth_path) -> None:
+    """ValueError ``detections.json: views[i].id: ... is not a view of truth.json`` for a
+    detection of a view that the truth does not have (its pose could not be compared)."""
+    known = {v.id for v in truth.views}
+    for i, v in enumerate(det.views):
+        if v.id not in known:
+            raise ValueError(f"{det.path}: views[{i}].id: {v.id!r} is not a view of {truth_path}")
 
 
 def add_arguments(parser) -> None:
@@ -863,15 +874,18 @@ def add_arguments(parser) -> None:
 
 def _checked_output(args) -> Path:
     """``--out`` (default DIR/calib.json), checked before the fit: writable, and none of
-    the data set's files (truth.json, detections.json, the images, the scene file)."""
+    the data set's files (truth.json, detections.json, the scene file, the images and
+    every file named like an image: a view's render record ``view_000.json``)."""
     from spherecat.calib.detect import DETECTIONS_FILE, IMAGE_SUFFIXES
     from spherecat.render.truth import TRUTH_FILE
 
     directory = Path(args.dir)
     suffixes = (*IMAGE_SUFFIXES, ".exr")
-    images = [p for p in directory.iterdir() if p.suffix.lower() in suffixes] if directory.is_dir() else []
+    files = list(directory.iterdir()) if directory.is_dir() else []
+    stems = {p.stem for p in files if p.suffix.lower() in suffixes}
+    rendered = [p for p in files if p.stem in stems]
     return output_file(directory / CALIB_FILE if args.out is None else args.out,
-                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, *images])
+                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, *rendered])
 
 
 @command("calibrate")

@@ -923,13 +923,45 @@ def _detect_views(directory, scene, progress: bool, settings: DetectorSettings |
     return doc, Detections(board=board, views=tuple(results), source=source, path=out, settings=doc["settings"])
 
 
-def _pixels_array(value, n: int, where: str) -> np.ndarray:
+#: A pixel farther than this many image sizes outside the image is refused on load: no
+#: lens or mirror images a board there, and such values (1e300) overflow the fit.
+MAX_IMAGE_SIZES_OUTSIDE = 100
+
+
+def _pixels_array(value, n: int, where: str, size=None) -> np.ndarray:
+    """(n, 2) pixels of a list of [u, v] pairs or nulls (a null, or a NaN pair, is a corner
+    not found). ``size``: (width, height) px of the image, bounding the pixels (see
+    MAX_IMAGE_SIZES_OUTSIDE); ValueError ``where[k]: problem``."""
     if not isinstance(value, list) or len(value) != n:
         raise ValueError(f"{where}: expected a list of {n} [u, v] pairs or nulls")
     try:
-        return np.array([[np.nan, np.nan] if p is None else [float(p[0]), float(p[1])] for p in value])
+        px = np.array([[np.nan, np.nan] if p is None else [float(p[0]), float(p[1])] for p in value])
     except (TypeError, ValueError, IndexError):
         raise ValueError(f"{where}: expected [u, v] pairs or nulls") from None
+    lo, hi = (-np.inf, np.inf) if size is None else (-MAX_IMAGE_SIZES_OUTSIDE * max(size),
+                                                      (MAX_IMAGE_SIZES_OUTSIDE + 1) * max(size))
+    for k, p in enumerate(px):
+        if np.isnan(p).all():
+            continue
+        if not np.isfinite(p).all():
+            raise ValueError(f"{where}[{k}]: [{p[0]}, {p[1]}] is not a finite pixel (null marks a corner not found)")
+        if np.any((p < lo) | (p > hi)):
+            raise ValueError(f"{where}[{k}]: [{p[0]:.6g}, {p[1]:.6g}] px lies more than {MAX_IMAGE_SIZES_OUTSIDE} "
+                             f"image sizes ({size[0]} x {size[1]} px) outside the image")
+    return px
+
+
+def _image_size(camera, where: str):
+    """(width, height) px of detections.json's ``camera``, or None when absent."""
+    if camera is None:
+        return None
+    try:
+        size = (camera["width"], camera["height"])
+    except (TypeError, KeyError):
+        raise ValueError(f"{where}: expected an object with width and height, got {camera!r}") from None
+    if not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size):
+        raise ValueError(f"{where}: width and height must be integers > 0, got {size}")
+    return size
 
 
 def load_detections(path) -> Detections:
@@ -960,7 +992,8 @@ def load_detections(path) -> Detections:
         raise ValueError(f"{path}: board.{exc}") from None
     if not isinstance(data.get("views"), list):
         raise ValueError(f"{path}: views: expected a list of views, got {data.get('views')!r}")
-    views = tuple(_view_from_json(v, board, f"{path}: views[{i}]") for i, v in enumerate(data["views"]))
+    size = _image_size(data.get("camera"), f"{path}: camera")
+    views = tuple(_view_from_json(v, board, f"{path}: views[{i}]", size) for i, v in enumerate(data["views"]))
     _reject_duplicates([(v.id, f"views[{i}]") for i, v in enumerate(views)],
                        lambda view_id, where: f"{path}: views: view id {view_id!r} is listed more than once "
                                               f"({', '.join(where)})")
@@ -968,16 +1001,19 @@ def load_detections(path) -> Detections:
                       settings=dict(data.get("settings", {})))
 
 
-def _view_from_json(v, board: Board, where: str) -> ViewDetection:
-    """One ``views[i]`` entry of detections.json; ValueError starting with ``where``."""
+def _view_from_json(v, board: Board, where: str, size=None) -> ViewDetection:
+    """One ``views[i]`` entry of detections.json; ``size`` (width, height) px bounds its
+    pixels; ValueError starting with ``where``."""
     if not isinstance(v, dict):
         raise ValueError(f"{where}: expected an object, got {v!r}")
     missing = [key for key in ("id", "image", "found", "reason", "ordering", "n_found", "flags", "corners_px",
                                "initial_px", "time_s") if key not in v]
     if missing:
         raise ValueError(f"{where}: missing field {missing[0]!r}")
-    corners = _pixels_array(v["corners_px"], board.n, f"{where}.corners_px")
-    initial = _pixels_array(v["initial_px"], board.n, f"{where}.initial_px")
+    if not isinstance(v["found"], bool):
+        raise ValueError(f"{where}.found: expected true or false, got {v['found']!r}")
+    corners = _pixels_array(v["corners_px"], board.n, f"{where}.corners_px", size)
+    initial = _pixels_array(v["initial_px"], board.n, f"{where}.initial_px", size)
     flags = v["flags"]
     if (not isinstance(flags, list) or len(flags) != board.n
             or not all(isinstance(f, int) and not isinstance(f, bool) and 0 <= f <= 255 for f in flags)):

@@ -14,7 +14,11 @@ What is checked:
 - a file is not a folder, and its folder exists and is writable (a file is replaced
   by a rename in its folder, so the folder's permission is what counts);
 - nothing written replaces an input: two paths are the same file when they resolve
-  to the same place (symbolic links followed) or are links to one inode.
+  to the same place (symbolic links followed) or are links to one inode;
+- no input lies inside a folder the command writes into or deletes (``renders/``,
+  ``figures/``: a render would replace ``renders/view_000.png``, ``--rerender`` deletes
+  the whole folder);
+- an output file's path does not end in a separator (``newname/`` names a folder).
 
 Writability is ``os.access(folder, W_OK | X_OK)``: it answers for the real user
 (root may write anywhere) and says no on a read-only file system.
@@ -58,6 +62,19 @@ def _spare_inputs(target: Path, inputs: Iterable[str | os.PathLike | None]) -> N
                               "choose another output")
 
 
+def _inside(path: Path, folder: Path) -> bool:
+    """``path`` resolves to a place inside ``folder`` (symbolic links followed)."""
+    return path.resolve().is_relative_to(folder.resolve())
+
+
+def _spare_input_folders(sub: Path, inputs: list) -> None:
+    """No input lies in the folder ``sub``, which the command writes into and may delete."""
+    for source in inputs:
+        if source is not None and str(source) and _inside(Path(source), sub):
+            raise OutputError(f"{sub}: holds {source}, an input of this command; this command writes into "
+                              "(and may delete) that folder: move the input or choose another output")
+
+
 def _creatable(folder: Path) -> None:
     """``folder`` (which does not exist) can be made: its nearest existing ancestor is a writable folder."""
     ancestor = folder.parent
@@ -75,7 +92,7 @@ def output_dir(path: str | os.PathLike, *, files: Iterable[str] = (), dirs: Iter
 
     path: the folder (created later by the command if missing). files, dirs: names
     the command writes inside it, as files and as folders. inputs: files the command
-    reads, none of which ``files`` may replace. what: the option named when ``path``
+    reads, none of which ``files`` may replace nor ``dirs`` hold. what: the option named when ``path``
     is empty. Raises OutputError (``PATH: problem``).
     """
     folder = _path(path, what)
@@ -98,6 +115,7 @@ def output_dir(path: str | os.PathLike, *, files: Iterable[str] = (), dirs: Iter
             raise OutputError(f"{sub}: exists and is not a folder")
         if sub.is_dir() and not _writable(sub):
             raise OutputError(f"{sub}: folder is not writable")
+        _spare_input_folders(sub, inputs)
     return folder
 
 
@@ -106,9 +124,12 @@ def output_file(path: str | os.PathLike, *, inputs: Iterable[str | os.PathLike |
     """Check an output file before a command writes it; returns it as a Path.
 
     Its folder must exist (a mistyped folder is not created) and be writable; the file
-    must not be a folder nor one of ``inputs``. Raises OutputError (``PATH: problem``).
+    must not be a folder (nor a path ending in a separator) nor one of ``inputs``.
+    Raises OutputError (``PATH: problem``).
     """
     target = _path(path, what)
+    if str(os.fspath(path)).endswith(tuple(sep for sep in (os.sep, os.altsep) if sep)):
+        raise OutputError(f"{os.fspath(path)}: ends in a separator, so it names a folder; give a file name")
     if target.is_dir():
         raise OutputError(f"{target}: is a folder; give a file name")
     folder = target.parent

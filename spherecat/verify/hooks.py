@@ -16,9 +16,11 @@ Two kinds of hook, each found by name and checked where it meets spherecat:
       # result: anything with the fields of CalibratorResult (attributes or mapping
       # keys); spherecat.calib.calibrate.CalibrationResult is one.
 
-A hook whose signature cannot take these arguments is refused when it is resolved; a
-result of the wrong shape or type is refused where it comes back (:class:`HookError`,
-a ValueError: ``spherecat validate`` exits 2 with its message).
+A hook whose signature cannot take these arguments, or whose file or module cannot be
+loaded (a syntax error), is refused when it is resolved; a result of the wrong shape,
+type or range is refused where it comes back; an exception raised inside a plug-in is
+reported as ``projector 'pj.py:boom' raised RuntimeError: boom``. Each is a
+:class:`HookError`, a ValueError: ``spherecat validate`` exits 2 with its one line.
 
 A name is resolved, in this order, as:
 
@@ -131,7 +133,7 @@ class Projector:
 
     def __call__(self, rig, points):
         points = np.asarray(points, dtype=float)
-        result = self.function(rig, points)
+        result = _call(self, "projector", rig, points)
         pixels, valid = _projector_arrays(result, self.name)
         if pixels.shape != points.shape[:-1] + (2,) or valid.shape != points.shape[:-1]:
             raise HookError(
@@ -168,13 +170,39 @@ class Calibrator:
     function: Callable
 
     def __call__(self, dataset_dir, init_center=None, init_radius=None, seed=0) -> CalibrationOutput:
-        result = self.function(dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
-        return check_calibration(result, self.name)
+        result = _call(self, "calibrator", dataset_dir, init_center=init_center, init_radius=init_radius, seed=seed)
+        return check_calibration(result, self.name, view_ids=_truth_view_ids(dataset_dir))
 
 
-def check_calibration(result, name: str) -> CalibrationOutput:
+def _call(hook, what: str, *args, **kwargs):
+    """``hook.function(*args, **kwargs)``; an exception raised inside a plug-in (not
+    spherecat's own "default", whose errors name their files) becomes a HookError."""
+    if hook.name == "default":
+        return hook.function(*args, **kwargs)
+    try:
+        return hook.function(*args, **kwargs)
+    except Exception as exc:
+        raise HookError(f"{what} {hook.name!r} raised {type(exc).__name__}: {exc}") from exc
+
+
+def _truth_view_ids(dataset_dir) -> set | None:
+    """The view ids of ``dataset_dir``/truth.json, or None when the folder has no truth."""
+    from spherecat.render.truth import TRUTH_FILE, load_truth
+
+    path = Path(dataset_dir) / TRUTH_FILE
+    return {v.id for v in load_truth(path).views} if path.is_file() else None
+
+
+def check_calibration(result, name: str, view_ids=None) -> CalibrationOutput:
     """``result`` checked against :class:`CalibratorResult`; HookError naming the
-    calibrator ``name`` and the field that is missing or malformed."""
+    calibrator ``name`` and the field that is missing or malformed. ``view_ids``: the
+    views of the data set (its truth), when known; a pose of any other view is refused.
+
+    Ranges: standard deviations, ``rms_px``, ``sigma_px`` and ``time_s`` are >= 0 (or
+    NaN where optional); counts are integers >= 0. A fit reported successful with a
+    mirror has a standard deviation (not NaN; inf marks an undetermined unknown) and a
+    covariance that is not all NaN: spherecat's own calibrator gives NaN only when it
+    has fewer residuals than unknowns, which it never reports as converged."""
     where = f"calibrator {name!r}: result"
     missing = [k for k in ("mirror", "poses", "std", "covariance", "success", "status", "message")
                if _field(result, k, _MISSING) is _MISSING]
@@ -188,27 +216,35 @@ def check_calibration(result, name: str) -> CalibrationOutput:
     cov = _array(_field(result, "covariance"), f"{where}.covariance", ndim=2)
     if mirror is not None and (cov.shape[0] < 4 or cov.shape[0] != cov.shape[1]):
         raise HookError(f"{where}.covariance: expected a square (n, n) matrix with n >= 4, got {cov.shape}")
-    poses = _poses(_field(result, "poses"), f"{where}.poses")
+    poses = _poses(_field(result, "poses"), f"{where}.poses", view_ids)
+    success = _typed(_field(result, "success"), (bool, np.bool_), f"{where}.success", bool)
+    std_center = _spread(_array(_field(std, "center", None), f"{where}.std.center", shape=(3,)),
+                         f"{where}.std.center", success and mirror is not None)
+    std_radius = float(_spread(_number(_field(std, "radius", None), f"{where}.std.radius"),
+                               f"{where}.std.radius", success and mirror is not None))
+    if success and mirror is not None and cov.size and np.isnan(cov).all():
+        raise HookError(f"{where}.covariance: all NaN for a successful fit with a mirror")
+    rig = _field(result, "rig", None)
+    if rig is not None and not isinstance(rig, spherecat.Rig):
+        raise HookError(f"{where}.rig: expected a spherecat.Rig or None, got {type(rig).__name__}")
     return CalibrationOutput(
-        mirror=mirror, poses=poses,
-        std_center=_array(_field(std, "center", None), f"{where}.std.center", shape=(3,)),
-        std_radius=_number(_field(std, "radius", None), f"{where}.std.radius"),
+        mirror=mirror, poses=poses, std_center=std_center, std_radius=std_radius,
         covariance=cov[:4, :4] if cov.shape[0] >= 4 else np.full((4, 4), np.nan),
-        success=_typed(_field(result, "success"), (bool, np.bool_), f"{where}.success", bool),
+        success=success,
         status=_typed(_field(result, "status"), str, f"{where}.status", str),
         message=_typed(_field(result, "message"), str, f"{where}.message", str),
-        rms_px=_number(_field(result, "rms_px", math.nan), f"{where}.rms_px"),
-        sigma_px=_number(_field(result, "sigma_px", math.nan), f"{where}.sigma_px"),
-        time_s=_number(_field(result, "time_s", math.nan), f"{where}.time_s"),
-        nfev=int(_number(_field(result, "nfev", 0), f"{where}.nfev")),
-        n_points=int(_number(_field(result, "n_points", 0), f"{where}.n_points")),
-        n_views=int(_number(_field(result, "n_views", len(poses)), f"{where}.n_views")),
+        rms_px=_spread(_number(_field(result, "rms_px", math.nan), f"{where}.rms_px"), f"{where}.rms_px"),
+        sigma_px=_spread(_number(_field(result, "sigma_px", math.nan), f"{where}.sigma_px"), f"{where}.sigma_px"),
+        time_s=_spread(_number(_field(result, "time_s", math.nan), f"{where}.time_s"), f"{where}.time_s"),
+        nfev=_count(_field(result, "nfev", 0), f"{where}.nfev"),
+        n_points=_count(_field(result, "n_points", 0), f"{where}.n_points"),
+        n_views=_count(_field(result, "n_views", len(poses)), f"{where}.n_views"),
         correlation_radius_center_distance=_number(
             _field(result, "correlation_radius_center_distance", math.nan), f"{where}.correlation_radius_center_distance"),
         pose_std={i: _array(s, f"{where}.pose_std[{i!r}]", shape=(6,)) for i, s in _pairs(
             _field(result, "pose_std", ()), f"{where}.pose_std")},
         skipped=[list(s) for s in _pairs(_field(result, "skipped", ()), f"{where}.skipped")],
-        rig=_field(result, "rig", None), result=result,
+        rig=rig, result=result,
     )
 
 
@@ -230,11 +266,14 @@ def _pairs(items, where: str) -> list[tuple]:
     return [tuple(item) for item in items]
 
 
-def _poses(items, where: str) -> dict:
+def _poses(items, where: str, view_ids=None) -> dict:
     out = {}
     for view_id, pose in _pairs(items, where):
         if view_id in out:
             raise HookError(f"{where}: view {view_id!r} given twice")
+        if view_ids is not None and view_id not in view_ids:
+            raise HookError(f"{where}: {view_id!r} is not a view of the data set's truth.json "
+                            f"(its views: {', '.join(sorted(view_ids))})")
         try:
             out[view_id] = spherecat.Pose(_field(pose, "rvec"), _field(pose, "tvec"))  # the stable public name
         except (TypeError, ValueError) as exc:
@@ -256,6 +295,23 @@ def _number(value, where: str) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise HookError(f"{where}: expected a number, got {type(value).__name__}")
     return float(value)
+
+
+def _spread(value, where: str, required: bool = False):
+    """``value`` (a float or an array): a standard deviation or another size, >= 0 or
+    inf; NaN only where not ``required``. HookError otherwise."""
+    a = np.asarray(value)
+    if np.any(a < 0) or (required and np.isnan(a).any()):
+        raise HookError(f"{where}: expected values >= 0{' (not NaN)' if required else ''}, got {value}")
+    return value
+
+
+def _count(value, where: str) -> int:
+    """``value`` as an integer >= 0: an int, or a float with an integer value."""
+    number = _number(value, where)
+    if not (math.isfinite(number) and number >= 0 and number == int(number)):
+        raise HookError(f"{where}: expected an integer >= 0, got {value!r}")
+    return int(number)
 
 
 def _typed(value, types, where: str, convert):
@@ -331,8 +387,9 @@ def _resolve(name: str, group: str, what: str) -> Callable:
     else:
         try:
             module = importlib.import_module(module_name)
-        except ImportError as exc:
-            raise HookError(f"{what} {name!r}: cannot import module {module_name!r} ({exc})") from None
+        except Exception as exc:  # ImportError, or SyntaxError and any error of the module's own code
+            raise HookError(f"{what} {name!r}: cannot import module {module_name!r} "
+                            f"({type(exc).__name__}: {exc})") from None
     try:
         function = getattr(module, attr)
     except AttributeError:
@@ -351,9 +408,9 @@ def _load_file(path: Path, name: str, what: str):
     sys.modules[module_name] = module
     try:
         spec.loader.exec_module(module)
-    except Exception:
+    except Exception as exc:  # SyntaxError, or any error of the file's own code
         del sys.modules[module_name]
-        raise
+        raise HookError(f"{what} {name!r}: cannot load {str(path)!r}: {type(exc).__name__}: {exc}") from None
     return module
 
 
