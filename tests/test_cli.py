@@ -206,3 +206,73 @@ def test_read_only_folders_are_refused_before_any_work(quick, tmp_path):
     answers = json.loads(proc.stdout.strip().splitlines()[-1])
     assert answers == [[2, [f"spherecat {argv[0]}: {message}"]] for argv, message in cases]
     assert tree(tmp_path) == before
+
+
+def test_inputs_inside_folders_the_run_writes_are_refused(tmp_path, capsys):
+    """A scene in OUT/renders would be overwritten by a render (view_000.png) or deleted
+    by --rerender; both are refused before any work."""
+    for name, extra in (("view_000.png", []), ("my.toml", ["--rerender"])):
+        out = tmp_path / name.replace(".", "_")
+        (out / "renders").mkdir(parents=True)
+        scene = out / "renders" / name
+        shutil.copy(QUICK, scene)
+        before = tree(tmp_path)
+        err = refused(capsys, ["validate", str(scene), "--out", str(out), "--set", "render.spp=4", "--quiet",
+                               *extra], "validate", out / "renders")
+        assert "an input of this command" in err and str(scene) in err
+        assert tree(tmp_path) == before
+
+
+def test_calibrate_spares_the_render_records(data, tmp_path, capsys):
+    record = data / "view_000.json"
+    record.write_text('{"a": "render record"}')
+    before = tree(tmp_path)
+    assert "is an input" in refused(capsys, ["calibrate", str(data), "--out", str(record)], "calibrate", record)
+    assert tree(tmp_path) == before
+
+
+def test_an_output_file_ending_in_a_separator_is_refused(data, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    before = tree(tmp_path)
+    assert "names a folder" in refused(capsys, ["calibrate", str(data), "--out", "newname/"], "calibrate",
+                                       "newname/")
+    assert tree(tmp_path) == before
+
+
+def _edit_detections(data: Path, edit) -> Path:
+    path = data / "detections.json"
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("edit, field, words", [
+    (lambda d: d["views"][1].update(id="view_009"), "views[1].id", "'view_009' is not a view of"),
+    (lambda d: d["views"][0].update(found="yes"), "views[0].found", "expected true or false, got 'yes'"),
+    (lambda d: (d.update(camera={"width": 640, "height": 480}), d["views"][0]["corners_px"].__setitem__(0, [1e300, 5])),
+     "views[0].corners_px[0]", "more than 100 image sizes (640 x 480 px)"),
+    (lambda d: d["views"][0]["corners_px"].__setitem__(0, [float("inf"), 5]), "views[0].corners_px[0]",
+     "not a finite pixel"),
+])
+def test_malformed_detections_are_refused_by_file_and_field(data, tmp_path, capsys, edit, field, words):
+    path = _edit_detections(data, edit)
+    before = tree(tmp_path)
+    assert words in refused(capsys, ["calibrate", str(data)], "calibrate", f"{path}: {field}")
+    assert tree(tmp_path) == before
+
+
+def test_not_found_corners_stay_allowed(data, capsys):
+    _edit_detections(data, lambda d: (d.update(camera={"width": 640, "height": 480}),
+                                      d["views"][0]["corners_px"].__setitem__(0, None)))
+    assert main(["calibrate", str(data)]) == 0
+
+
+def test_a_closed_stdout_exits_141_without_a_traceback(data):
+    """``spherecat calibrate DIR | head -1``: the reader is gone before the first line."""
+    proc = subprocess.Popen([sys.executable, "-m", "spherecat.cli", "calibrate", str(data)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

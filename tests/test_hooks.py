@@ -146,12 +146,47 @@ GOOD = {"mirror": sc.SphericalMirror((0.0, 0.0, 300.0), 50.0), "poses": [("v0", 
     ({"std": {"center": [0.1, 0.1, 0.1], "radius": "small"}}, "result.std.radius: expected a number"),
     ({"covariance": np.eye(3)}, "n >= 4"),
     ({"success": "yes"}, "result.success: expected bool"),
+    ({"nfev": float("inf")}, "result.nfev: expected an integer >= 0"),
+    ({"nfev": float("nan")}, "result.nfev: expected an integer >= 0"),
+    ({"nfev": 2.7}, "result.nfev: expected an integer >= 0"),
+    ({"n_points": -3}, "result.n_points: expected an integer >= 0"),
+    ({"rig": "abc"}, "result.rig: expected a spherecat.Rig or None, got str"),
+    ({"std": {"center": [0.1, 0.1, 0.2], "radius": -1.0}}, "result.std.radius: expected values >= 0"),
+    ({"std": {"center": [0.1, np.nan, 0.2], "radius": 0.05}}, "result.std.center: expected values >= 0 (not NaN)"),
+    ({"covariance": np.full((4, 4), np.nan)}, "result.covariance: all NaN for a successful fit"),
+    ({"rms_px": -5.0}, "result.rms_px: expected values >= 0"),
 ])
 def test_calibrator_results_are_checked_against_the_contract(change, words):
     result = {k: v for k, v in {**GOOD, **change}.items() if v is not None}
     with pytest.raises(hooks.HookError) as info:
         hooks.check_calibration(result, "mine")
     assert str(info.value).startswith("calibrator 'mine': result") and words in str(info.value)
+
+
+def test_poses_of_views_the_truth_lacks_are_refused():
+    with pytest.raises(hooks.HookError, match=r"result.poses: 'v0' is not a view of the data set's truth.json"):
+        hooks.check_calibration(GOOD, "mine", view_ids={"v1", "v2"})
+    assert set(hooks.check_calibration(GOOD, "mine", view_ids={"v0", "v1"}).poses) == {"v0"}
+
+
+def test_a_failed_fit_may_leave_its_spread_unknown():
+    failed = {**GOOD, "mirror": None, "success": False, "std": {"center": [np.nan] * 3, "radius": np.nan},
+              "covariance": np.zeros((0, 0))}
+    assert np.isnan(hooks.check_calibration(failed, "mine").std_radius)
+
+
+def test_errors_inside_plug_ins_become_one_line_hook_errors(tmp_path, rig):
+    (tmp_path / "bad.py").write_text("def f(:\n")
+    (tmp_path / "pj.py").write_text('def boom(rig, points):\n    raise RuntimeError("boom")\n\n'
+                                    'def cal(dataset_dir, init_center=None, init_radius=None, seed=0):\n'
+                                    '    return 1 / 0\n')
+    with pytest.raises(hooks.HookError, match=r"projector '.*bad.py:f': cannot load .*SyntaxError"):
+        hooks.projector(f"{tmp_path / 'bad.py'}:f")
+    boom = hooks.projector(f"{tmp_path / 'pj.py'}:boom")
+    with pytest.raises(hooks.HookError, match=r"^projector '.*pj.py:boom' raised RuntimeError: boom$"):
+        boom(rig, np.zeros((1, 3)))
+    with pytest.raises(hooks.HookError, match=r"calibrator '.*pj.py:cal' raised ZeroDivisionError"):
+        hooks.calibrator(f"{tmp_path / 'pj.py'}:cal")(tmp_path)
 
 
 def test_a_documented_result_as_attributes_or_mapping_gives_one_output():
