@@ -175,8 +175,12 @@ def test_a_failed_fit_may_leave_its_spread_unknown():
     assert np.isnan(hooks.check_calibration(failed, "mine").std_radius)
 
 
-def test_errors_inside_plug_ins_become_one_line_hook_errors(tmp_path, rig):
+def test_errors_inside_plug_ins_become_one_line_hook_errors(tmp_path, rig, monkeypatch):
     (tmp_path / "bad.py").write_text("def f(:\n")
+    (tmp_path / "badmodule_hooks.py").write_text("def f(:\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(hooks.HookError, match=r"cannot import module 'badmodule_hooks' \(SyntaxError"):
+        hooks.projector("badmodule_hooks:f")
     (tmp_path / "pj.py").write_text('def boom(rig, points):\n    raise RuntimeError("boom")\n\n'
                                     'def cal(dataset_dir, init_center=None, init_radius=None, seed=0):\n'
                                     '    return 1 / 0\n')

@@ -573,3 +573,14 @@ def test_validate_writes_its_report_with_the_same_builder(quick_run):
     assert "the scene's true camera (truth.json)" in md
     views = json.loads((out / "quick" / "metrics.json").read_text())["views"]
     assert len(list((out / "quick" / "figures").glob("full_*.png"))) == len(views)
+
+
+def test_validate_scene_never_deletes_a_folder_holding_its_scene(tmp_path):
+    """The Python API (as suites and sweeps use it) refuses a scene inside OUT/renders
+    before --rerender's delete, as the command line does."""
+    scene = tmp_path / "renders" / "my.toml"
+    scene.parent.mkdir()
+    shutil.copy(REPO / "scenes" / "quick.toml", scene)
+    with pytest.raises(ValueError, match="renders: holds .*my.toml, an input of this command"):
+        validate.validate_scene(scene, tmp_path, overrides={"render.spp": 4}, rerender=True, progress=False)
+    assert scene.read_text() == (REPO / "scenes" / "quick.toml").read_text()

@@ -49,6 +49,7 @@ from spherecat.calib.detect import detect_dataset
 from spherecat.model.camera import INTRINSICS
 from spherecat.io.atomic import write_json
 from spherecat.io.camerafile import camera_dict
+from spherecat.io.outputs import output_dir
 from spherecat.render.render import render_scene
 from spherecat.render.truth import load_truth
 from spherecat.report import figures, report
@@ -58,7 +59,7 @@ from spherecat.scene.scenefile import load_scene
 from spherecat.verify import hooks, modelcheck
 from spherecat.verify.metrics import TruthComparison, baseline_metrics, compare_with_truth
 from spherecat.verify.regression import check_regression, load_baseline
-from spherecat.verify.runfolder import RunFolder
+from spherecat.verify.runfolder import INCOMING, RunFolder
 from spherecat.verify.thresholds import check_limits, load_thresholds
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -319,6 +320,8 @@ def plan_run(scene_path, out_dir, *, overrides=None, limits=None, tolerances=Non
     renders = out_dir / "renders"
     if renders.is_symlink():
         raise ValueError(f"{renders}: is a symbolic link; the renders must lie inside the output folder")
+    # The run writes into these folders and rerender deletes renders/: no input may lie there.
+    output_dir(out_dir, dirs=("renders", "figures", INCOMING), inputs=[scene_path, baseline])
     return Plan(Path(scene_path), scene, dict(overrides or {}), out_dir, limits, tolerances, options or Options(),
                 projector, calibrator, None if baseline is None else Path(baseline),
                 None if baseline is None else load_baseline(baseline), suite, rerender)
