@@ -1109,6 +1109,8 @@ def calibrate_dataset(directory, init_center=None, init_radius=None, seed=0, ref
     known = nominal(directory, truth, scene, camera, det.board if photos and board is None else board)
     if known.camera is None:
         raise ValueError(f"{directory}: no {TRUTH_FILE}; for a folder of photos give the camera (--camera FILE)")
+    if truth is not None:
+        _check_known_views(det, truth, directory / TRUTH_FILE)
     if (det.board.cols, det.board.rows, det.board.square) != (known.board.cols, known.board.rows, known.board.square):
         raise ValueError(f"{det.path}: board: {det.board.cols}x{det.board.rows} ({det.board.square} mm) does not match "
                          f"the camera's source ({known.board.cols}x{known.board.rows}, {known.board.square} mm)")
@@ -1170,6 +1172,15 @@ def bound_messages(result: CalibrationResult, lower, upper) -> list[str]:
     return lines
 
 
+def _check_known_views(det, truth, truth_path) -> None:
+    """ValueError ``detections.json: views[i].id: ... is not a view of truth.json`` for a
+    detection of a view that the truth does not have (its pose could not be compared)."""
+    known = {v.id for v in truth.views}
+    for i, v in enumerate(det.views):
+        if v.id not in known:
+            raise ValueError(f"{det.path}: views[{i}].id: {v.id!r} is not a view of {truth_path}")
+
+
 def add_arguments(parser) -> None:
     """Arguments of ``spherecat calibrate``."""
     parser.add_argument("dir", metavar="DIR", help="a detected set: DIR/detections.json with DIR/truth.json, "
@@ -1219,15 +1230,18 @@ def declared_covariance(stds):
 
 def _checked_output(args) -> Path:
     """``--out`` (default DIR/calib.json), checked before the fit: writable, and none of
-    the data set's files (truth.json, detections.json, the images, the scene and camera files)."""
+    the data set's files (truth.json, detections.json, the scene and camera files, the images and
+    every file named like an image: a view's render record ``view_000.json``)."""
     from spherecat.calib.detect import DETECTIONS_FILE, IMAGE_SUFFIXES
     from spherecat.render.truth import TRUTH_FILE
 
     directory = Path(args.dir)
     suffixes = (*IMAGE_SUFFIXES, ".exr")
-    images = [p for p in directory.iterdir() if p.suffix.lower() in suffixes] if directory.is_dir() else []
+    files = list(directory.iterdir()) if directory.is_dir() else []
+    stems = {p.stem for p in files if p.suffix.lower() in suffixes}
+    rendered = [p for p in files if p.stem in stems]
     return output_file(directory / CALIB_FILE if args.out is None else args.out,
-                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, args.camera, *images])
+                       inputs=[directory / TRUTH_FILE, directory / DETECTIONS_FILE, args.scene, args.camera, *rendered])
 
 
 @command("calibrate")
