@@ -155,6 +155,9 @@ def test_ctrl_c_prints_one_line_and_exits_130(data):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(10)
 
+        # A job started in the background by a non-interactive shell inherits SIGINT
+        # ignored; Ctrl-C in a terminal gets Python's own handler, so the test gives it that.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         calibrate.calibrate_dataset = interrupted_fit
         sys.exit(main(["calibrate", sys.argv[1]]))
     """)
