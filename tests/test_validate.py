@@ -573,3 +573,84 @@ def test_validate_writes_its_report_with_the_same_builder(quick_run):
     assert "the scene's true camera (truth.json)" in md
     views = json.loads((out / "quick" / "metrics.json").read_text())["views"]
     assert len(list((out / "quick" / "figures").glob("full_*.png"))) == len(views)
+
+
+def _two_step_synthetic(sigma_px=0.03, seed=5):
+    """The two-step chain on simulated detections of the quick scene (no render): 10
+    direct views projected by cv2.projectPoints (an independent projector) with
+    Gaussian noise, 8 mirror views by the model. Returns (scene, truth-like record,
+    intrinsics result, one-step and two-step CalibrationOutput)."""
+    import cv2
+
+    from spherecat.calib.intrinsics import calibrate_intrinsics
+
+    scene = load_scene(REPO / "scenes" / "quick.toml", overrides={
+        "views.count": 8, "direct.count": 10, "direct.distance": [500.0, 900.0], "direct.max_tilt_deg": 40.0})
+    cam, board, rng = scene.rig.camera, scene.board, np.random.default_rng(seed)
+    direct = {}
+    for k, pose in enumerate(scene.direct_poses):
+        px, _ = cv2.projectPoints(board.points, pose.rvec, pose.tvec, cam.K, cam.dist)
+        direct[f"direct_{k:03d}"] = px.reshape(-1, 2) + rng.normal(0.0, sigma_px, (board.n, 2))
+    intr = calibrate_intrinsics(board, direct, cam.size)
+    obs = synthetic_observations(scene.rig, board, scene.poses, sigma_px=sigma_px, seed=seed)
+    mirror0 = cal.perturbed_mirror(scene.mirror, seed)
+    one = cal.calibrate(sc.Rig(cam, mirror0), board, obs, intrinsics_exact=True)
+    two = cal.calibrate(sc.Rig(intr.camera, mirror0), board, obs, camera_covariance=intr)
+    truth = SimpleNamespace(camera=cam, mirror=scene.mirror)
+    return scene, truth, intr, hooks.check_calibration(one, "one"), hooks.check_calibration(two, "two")
+
+
+def test_two_step_metrics_against_the_truth():
+    """The two-step record of validate: every intrinsic's error is its estimate minus the
+    scene's true value (read from the scene, not from the code under test), within 4 of
+    its own std; the two-step mirror's errors are against the true mirror, in the
+    covariance with the intrinsics' share propagated (which must make them consistent:
+    Mahalanobis < 4 where the fit's own covariance alone would not be wider)."""
+    scene, truth, intr, one, two = _two_step_synthetic()
+    records = [{"id": f"direct_{k:03d}", "found": True} for k in range(10)]
+    metrics, record = validate._two_step_record(truth, intr, records, two, one)
+    true = {"fx": 1300.0, "fy": 1300.0, "cx": 319.5, "cy": 239.5, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+            "k3": 0.0}  # scenes/quick.toml's [camera]
+    K, d = intr.camera.K, intr.camera.dist
+    est = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], **dict(zip(("k1", "k2", "p1", "p2", "k3"), d))}
+    assert set(intr.names) == set(true)
+    for k, name in enumerate(intr.names):
+        assert metrics[f"intrinsics.{name}.err"] == pytest.approx(est[name] - true[name], abs=1e-12)
+        assert metrics[f"intrinsics.{name}.err_sigma"] == pytest.approx(abs(est[name] - true[name]) / intr.std[k])
+        assert metrics[f"intrinsics.{name}.err_sigma"] < 4.0
+    assert metrics["intrinsics.fx.rel_err"] == pytest.approx(abs(K[0, 0] - 1300.0) / 1300.0)
+    # OpenCV's RMS is of the 2-D distance: sigma sqrt(2) for noise sigma per coordinate
+    assert metrics["intrinsics.n_views"] == 10
+    assert metrics["intrinsics.rms_px"] == pytest.approx(0.03 * math.sqrt(2), rel=0.1)
+    err = np.r_[two.mirror.center - np.array([-1.9, -8.6, 284.3]), two.mirror.radius - 50.0]
+    assert metrics["twostep.radius.err_mm"] == pytest.approx(err[3], abs=1e-12)
+    assert metrics["twostep.center.err_mm"] == pytest.approx(np.linalg.norm(err[:3]), abs=1e-12)
+    assert metrics["twostep.mirror.mahalanobis"] == pytest.approx(
+        math.sqrt(err @ np.linalg.solve(two.result.covariance[:4, :4], err)))
+    assert metrics["twostep.mirror.mahalanobis"] < 4.0 and metrics["twostep.success"] == 1
+    assert metrics["twostep.radius.change_mm"] == pytest.approx(two.mirror.radius - one.mirror.radius, abs=1e-12)
+    # the propagated covariance is wider than the one-step fit's (the intrinsics' share)
+    assert metrics["twostep.radius.std_mm"] > one.std_radius
+    assert not any(k.startswith("calib.") for k in metrics) and "twostep.time_s" not in metrics
+    assert [r["name"] for r in record["intrinsics"]["rows"]] == list(intr.names)
+    assert record["calibration"]["mirror"]["radius"] == two.mirror.radius
+    # the report's section shows both mirrors with the digits their std warrants
+    from spherecat.report.report import build_report
+    from spherecat.verify.metrics import calibration_metrics
+
+    doc = {"twostep": record, "calibration": calibration_metrics(truth, one).summary["calibration"],
+           "truth": {"mirror": {"center": [-1.9, -8.6, 284.3], "radius": 50.0}}}
+    md = build_report(doc, {}).to_markdown()
+    assert "Two-step calibration" in md and pm(two.mirror.radius, two.std_radius) in md
+    assert pm(one.mirror.radius, one.std_radius) in md and pm(K[0, 0], intr.std[0]) in md
+
+
+def test_two_step_record_when_the_intrinsics_fail():
+    """Fewer than 3 direct boards: no intrinsics, a message, and only the count as a
+    metric, so that every limit on the rest fails as missing."""
+    records = [{"id": "direct_000", "found": True}, {"id": "direct_001", "found": False}]
+    metrics, record = validate._two_step_record(None, None, records, None, None)
+    assert metrics == {"intrinsics.n_views": 1}
+    assert "1/2 direct boards found" in record["message"]
+    limits = {"twostep.radius.abs_err_mm": Limit(max=0.05)}
+    assert [c.status for c in check_limits(metrics, limits)] == ["MISSING"]

@@ -234,7 +234,8 @@ def build_report(doc: dict, figures: dict[str, Figure]) -> Report:
     """
     rep = Report(_title(doc))
     for section in (_intro_section, _verdict_section, _mirror_section, _headline_section, _pictures_section,
-                    _views_section, _intrinsics_section, _baseline_section, _full_views_section, _appendix):
+                    _views_section, _intrinsics_section, _twostep_section, _baseline_section, _full_views_section,
+                    _appendix):
         section(rep, doc, figures)
     return rep
 
@@ -420,6 +421,41 @@ def _intrinsics_section(rep: Report, doc: dict, figures: dict) -> None:
                   + (f"; refined by the calibration: {', '.join(refined)}." if refined else
                      "; held fixed in the calibration."))
     rep.table(["intrinsic", "value"], rows, align="lr")
+
+
+def _twostep_section(rep: Report, doc: dict, figures: dict) -> None:
+    """The two-step chain (validate with direct views): the intrinsics from the direct
+    views against the truth, and the mirror fitted with them beside the one-step mirror
+    (true intrinsics)."""
+    two = doc.get("twostep")
+    if not two:
+        return
+    rep.heading("Two-step calibration: intrinsics from the direct views")
+    if "intrinsics" not in two:
+        rep.paragraph(two.get("message", "not run"))
+        return
+    intr = two["intrinsics"]
+    rep.paragraph(f"Step one: {_i(intr['n_views'])} direct views, cv2.calibrateCamera on spherecat's refined corners, "
+                  f"RMS {fmt(intr['rms_px'])} px. Step two: the mirror calibrated with these intrinsics (not the true "
+                  "ones), their covariance propagated into the mirror's.")
+    rep.table(["intrinsic", "estimate ± std", "truth", "error", "|error| / std"],
+              [[r["name"], pm(r["value"], r["std"]), f"{r['truth']:.10g}", r["value"] - r["truth"],
+                abs(r["value"] - r["truth"]) / r["std"] if r["std"] else None] for r in intr["rows"]], align="lrrrr")
+    one, cal, truth = doc.get("calibration", {}), two.get("calibration", {}), doc.get("truth", {}).get("mirror")
+    if not (cal.get("mirror") and truth):
+        rep.paragraph(f"Two-step mirror: {cal.get('status', '?')}: {cal.get('message', '')}")
+        return
+    rows = []
+    for k, name in enumerate(("radius (mm)", "centre x (mm)", "centre y (mm)", "centre z (mm)")):
+        t = truth["radius"] if k == 0 else truth["center"][k - 1]
+        row = [name, f"{t:.10g}"]
+        for c in (one, cal):
+            e = c["mirror"]["radius"] if k == 0 else c["mirror"]["center"][k - 1]
+            sd = c["std"]["radius"] if k == 0 else c["std"]["center"][k - 1]
+            row += [pm(e, sd), e - t] if c.get("mirror") else [None, None]
+        rows.append(row + [abs(row[-1]) / (cal["std"]["radius"] if k == 0 else cal["std"]["center"][k - 1])])
+    rep.table(["parameter", "truth", "one-step (true intrinsics)", "error", "two-step", "error",
+               "two-step |error| / std"], rows, align="lrrrrrr")
 
 
 def _full_views_section(rep: Report, doc: dict, figures: dict) -> None:

@@ -9,6 +9,10 @@ the flat ``metrics`` table of metrics.json (names and units in docs/validation.m
 - :func:`pose_metrics`: recovered against true board poses (degrees, mm, sigma units);
 - :func:`residual_metrics`: detected minus re-projected corners through the projector
   under test (px), and the normality of their x components;
+- :func:`intrinsics_metrics`: the camera calibrated from the direct views (the two-step
+  chain's first step) against the true camera, in values and in its own std;
+- :func:`twostep_metrics`: the mirror calibrated with those intrinsics, as
+  :func:`calibration_metrics` measures it, under ``twostep.*``;
 - :func:`baseline_metrics`: the central (Mei unified) baseline on the same detections;
   :func:`baseline_without_truth` for data without truth (``spherecat report``).
 
@@ -313,6 +317,78 @@ def compare_with_truth(truth, detections: dict, calib, projector) -> TruthCompar
     return TruthComparison(detection, calibration_metrics(truth, calib), pose_metrics(truth, calib),
                            residual_metrics(truth, detection.detected, calib, projector),
                            [v.id for v in truth.views])
+
+
+# --------------------------------------------------------------------------- the two-step chain
+
+
+@dataclass(frozen=True)
+class IntrinsicsMetrics:
+    """The intrinsics calibrated from the direct views against the true camera.
+
+    ``names``: the estimated intrinsics (an IntrinsicsResult's order); ``value``,
+    ``truth``, ``std``: (n,) estimate, true value (0 for a term the true camera lacks) and
+    the estimate's std, px for fx..cy, unitless for the distortion terms; ``rms_px``:
+    OpenCV's RMS reprojection error; ``n_views``: direct views calibrated."""
+
+    names: tuple
+    value: np.ndarray
+    truth: np.ndarray
+    std: np.ndarray
+    rms_px: float
+    n_views: int
+
+    def metrics(self) -> dict:
+        """``intrinsics.<name>.err`` (estimate - truth) and ``.err_sigma`` (|err| / std)
+        for each estimated intrinsic, ``.rel_err`` (|err| / truth) for fx and fy (the
+        issue's 0.1 % target), and the fit's ``rms_px`` and ``n_views``."""
+        err = self.value - self.truth
+        out = {"intrinsics.rms_px": self.rms_px, "intrinsics.n_views": self.n_views}
+        for name, e, s, t in zip(self.names, err, self.std, self.truth):
+            out[f"intrinsics.{name}.err"] = float(e)
+            out[f"intrinsics.{name}.err_sigma"] = abs(float(e)) / s if s > 0 else NAN
+            if name in ("fx", "fy"):
+                out[f"intrinsics.{name}.rel_err"] = abs(float(e)) / t
+        return out
+
+    @property
+    def record(self) -> dict:
+        """metrics.json's ``intrinsics`` rows: name, value, std, truth per intrinsic."""
+        return {"rms_px": self.rms_px, "n_views": self.n_views,
+                "rows": [{"name": n, "value": float(v), "std": float(s), "truth": float(t)}
+                         for n, v, s, t in zip(self.names, self.value, self.std, self.truth)]}
+
+
+def intrinsics_metrics(true_camera, result) -> IntrinsicsMetrics:
+    """``result`` (a :class:`spherecat.calib.intrinsics.IntrinsicsResult`) against
+    ``true_camera`` (a Camera), intrinsic by intrinsic, by name."""
+    est = dict(zip(result.camera.intrinsic_names, result.camera.intrinsics))
+    true = dict(zip(true_camera.intrinsic_names, true_camera.intrinsics))
+    names = tuple(result.names)
+    return IntrinsicsMetrics(names, np.array([est[n] for n in names]), np.array([true.get(n, 0.0) for n in names]),
+                             np.asarray(result.std, float), float(result.rms_px), len(result.view_rms_px))
+
+
+#: calibration_metrics' names that twostep_metrics leaves out: wall time (never a gate).
+TWOSTEP_SKIP = ("calib.time_s",)
+
+
+def twostep_metrics(truth, calib, one_step) -> tuple[dict, dict]:
+    """The two-step mirror ``calib`` (a CalibrationOutput, fitted with the intrinsics of
+    the direct views and their covariance) against ``truth``: (metrics, record).
+
+    metrics: :func:`calibration_metrics`' ``calib.*`` names as ``twostep.*`` (the error
+    sigma and Mahalanobis distance are in ``calib``'s covariance, the intrinsics' share
+    propagated), and ``twostep.radius.change_mm`` / ``twostep.center.change_mm``: the
+    two-step mirror minus ``one_step``'s (the run's calibration with the true
+    intrinsics; NaN where either has no mirror). record: its ``calibration`` summary."""
+    cm = calibration_metrics(truth, calib)
+    out = {"twostep." + k.split(".", 1)[1]: v for k, v in cm.metrics().items() if k not in TWOSTEP_SKIP}
+    both = calib.mirror is not None and one_step.mirror is not None
+    out["twostep.radius.change_mm"] = float(calib.mirror.radius - one_step.mirror.radius) if both else NAN
+    out["twostep.center.change_mm"] = float(np.linalg.norm(np.asarray(calib.mirror.center)
+                                                           - np.asarray(one_step.mirror.center))) if both else NAN
+    return out, cm.summary["calibration"]
 
 
 # --------------------------------------------------------------------------- the central baseline

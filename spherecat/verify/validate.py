@@ -8,6 +8,8 @@ The chain (:func:`validate_scene`):
    hidden and inside-the-mirror points that must come out invalid, and the Jacobians
    against finite differences;
 2. render (finished views in ``OUT/renders`` are reused), detect, calibrate;
+   with direct views in the scene, the two-step chain too (:func:`two_step`): the
+   camera calibrated from the direct views, then the mirror with those intrinsics;
 3. the projector on a sample of the true corners against the brute force, and the
    comparison with ``truth.json`` (:mod:`spherecat.verify.metrics`): detection,
    calibration, poses, residuals;
@@ -44,8 +46,10 @@ import cv2
 import numpy as np
 
 from spherecat.calib.calibfile import write_calibration
-from spherecat.calib.calibrate import CalibrationResult, calibrate, initial_poses, perturbed_mirror
+from spherecat.calib.calibrate import (CalibrationResult, calibrate, calibrate_dataset, initial_poses,
+                                       perturbed_mirror)
 from spherecat.calib.detect import detect_dataset
+from spherecat.calib.intrinsics_cli import calibrate_folder
 from spherecat.model.camera import INTRINSICS
 from spherecat.io.atomic import write_json
 from spherecat.io.camerafile import camera_dict
@@ -56,7 +60,8 @@ from spherecat.report.cli import full_view_figure
 from spherecat.report.report import Figure
 from spherecat.scene.scenefile import load_scene
 from spherecat.verify import hooks, modelcheck
-from spherecat.verify.metrics import TruthComparison, baseline_metrics, compare_with_truth
+from spherecat.verify.metrics import (TruthComparison, baseline_metrics, compare_with_truth, intrinsics_metrics,
+                                      twostep_metrics)
 from spherecat.verify.regression import check_regression, load_baseline
 from spherecat.verify.runfolder import RunFolder
 from spherecat.verify.thresholds import check_limits, load_thresholds
@@ -85,7 +90,8 @@ class Options:
     benchmark, reports/benchmark/projection.json, with the per-point loop, when it
     exists, else "short"), "short" (measure FP/BP throughput for n up to
     benchmark_max_n points in this run) or "none"; central: fit the central (Mei
-    unified) baseline on the same detections.
+    unified) baseline on the same detections; twostep: when the scene has direct views,
+    run the two-step chain (:func:`two_step`) as well.
     """
 
     reference_sample: int = 200
@@ -97,6 +103,7 @@ class Options:
     benchmark: str = "auto"
     benchmark_max_n: int = 100_000
     central: bool = True
+    twostep: bool = True
 
     def __post_init__(self):
         if self.benchmark not in ("auto", "short", "none"):
@@ -179,6 +186,46 @@ def run_chain(scene, data_dir: Path, calibrator, steps: Steps, progress: bool = 
               "views_rendered": sum(not v.resumed for v in rendered.views),
               "view_time_s": sum(v.time_s for v in rendered.views)}
     return load_truth(data_dir), detections, calib, render
+
+
+# --------------------------------------------------------------------------- the two-step chain
+
+
+def two_step(truth, data_dir: Path, seed: int, steps: Steps, progress: bool = True):
+    """The paper's two-step calibration on a rendered set with direct views.
+
+    Step one (:func:`spherecat.calib.intrinsics_cli.calibrate_folder`, as ``spherecat
+    intrinsics`` does): the direct views' corners by detect_direct (spherecat's saddle
+    refinement) and the camera by cv2.calibrateCameraExtended, with the full covariance
+    of its intrinsics. Step two: the mirror by spherecat's own
+    :func:`spherecat.calib.calibrate.calibrate_dataset` (whatever calibrator hook the
+    run tests: a hook takes no camera), from the same seeded start as the run's
+    calibration, with those intrinsics instead of the true ones and their covariance
+    propagated into the mirror's.
+
+    Returns (IntrinsicsResult, the direct views' records, CalibrationOutput), both None
+    where fewer than 3 direct boards were found.
+    """
+    intr, records, _ = steps.run("intrinsics", f"intrinsics from {len(truth.direct_views)} direct views",
+                                 calibrate_folder, data_dir, progress=progress)
+    if intr is None:
+        return None, records, None
+    result = steps.run("twostep", "calibrate with those intrinsics (two-step)", calibrate_dataset, data_dir, seed=seed,
+                       camera=intr.camera, camera_covariance=intr)
+    return intr, records, hooks.check_calibration(result, "two-step")
+
+
+def _two_step_record(truth, intr, records, calib2, one_step) -> tuple[dict, dict]:
+    """(metrics, metrics.json's ``twostep`` record) of :func:`two_step`'s results. When
+    the intrinsics could not be calibrated the metrics give ``intrinsics.n_views`` alone,
+    so that the limits on the rest fail as missing."""
+    if intr is None:
+        return {"intrinsics.n_views": sum(r["found"] for r in records)}, {"message": f"not run: {sum(r['found'] for r in records)}/{len(records)} direct boards found; "
+                               "the intrinsics need 3", "views": records}
+    im = intrinsics_metrics(truth.camera, intr)
+    metrics, calibration = twostep_metrics(truth, calib2, one_step)
+    return im.metrics() | metrics, {"intrinsics": im.record | {"camera": camera_dict(intr.camera)},
+                                    "views": records, "calibration": calibration}
 
 
 # --------------------------------------------------------------------------- Table 1, Fig. 4
@@ -347,7 +394,8 @@ def validate_scene(scene_path, out_dir, *, progress=True, prefix="", **kwargs) -
     """
     plan = plan_run(scene_path, out_dir, **kwargs)
     o = plan.options
-    steps = Steps(7 + o.table1 + o.central + (o.benchmark != "none"), quiet=not progress, prefix=prefix)
+    two = 2 * (o.twostep and len(plan.scene.direct_poses) > 0)
+    steps = Steps(7 + two + o.table1 + o.central + (o.benchmark != "none"), quiet=not progress, prefix=prefix)
     started, t_start = time.strftime("%Y-%m-%dT%H:%M:%S%z"), time.perf_counter()
     with RunFolder(plan.out_dir) as incoming:
         data_dir = plan.out_dir / "renders"
@@ -375,6 +423,12 @@ def _measure(plan: Plan, data_dir: Path, incoming: Path, steps: Steps, progress:
     cmp = steps.run("compare", "compare with the truth", compare_with_truth, truth, detections, calib, plan.projector)
     _write_calibration(calib, cmp, incoming / "calib.json")
     doc = _document(plan, mc, cmp, render)
+    if o.twostep and truth.direct_views:
+        intr, records, calib2 = two_step(truth, data_dir, scene.seed, steps, progress)
+        metrics, doc["twostep"] = _two_step_record(truth, intr, records, calib2, calib)
+        doc["metrics"].update(metrics)
+        if calib2 is not None:
+            write_calibration(calib2.result, incoming / "calib_twostep.json")
     figs = {}
     if o.table1:
         rows = steps.run("table1", "Table 1: analytic against finite-difference Jacobian", jacobian_agreement, truth,
