@@ -654,3 +654,27 @@ def test_two_step_record_when_the_intrinsics_fail():
     assert "1/2 direct boards found" in record["message"]
     limits = {"twostep.radius.abs_err_mm": Limit(max=0.05)}
     assert [c.status for c in check_limits(metrics, limits)] == ["MISSING"]
+
+
+def test_validate_runs_the_two_step_chain_with_direct_views(quick_run, tmp_path):
+    """The quick scene's renders plus 4 direct views (rendered here, 640x480): validate
+    calibrates the camera from them, then the mirror with those intrinsics. The one-step
+    numbers (calib.*) are the quick suite's own, the two-step mirror is compared with the
+    scene's true mirror and written to calib_twostep.json, and the report shows it."""
+    from spherecat.calib.calibfile import load_calibration
+
+    out, _, _ = quick_run
+    onestep = json.loads((out / "quick" / "metrics.json").read_text())["metrics"]
+    direct = {"direct.count": 4, "direct.distance": [500.0, 900.0], "direct.max_tilt_deg": 40.0}
+    run = validate.validate_scene(REPO / "scenes" / "quick.toml", _renders_of(quick_run, tmp_path / "two"),
+                                  overrides=direct, options=CHEAP, progress=False)
+    m = run.doc["metrics"]
+    assert m["intrinsics.n_views"] == 4 and m["intrinsics.fx.rel_err"] < 1e-2
+    for name in ("calib.radius.err_mm", "calib.center.err_mm", "calib.mirror.mahalanobis"):
+        assert m[name] == onestep[name], name
+    two = load_calibration(run.out_dir / "calib_twostep.json")
+    assert two.rig.camera.K[0, 0] - 1300.0 == pytest.approx(m["intrinsics.fx.err"], abs=1e-9)
+    assert m["twostep.radius.err_mm"] == pytest.approx(two.rig.mirror.radius - 50.0, abs=1e-12)
+    assert m["twostep.center.err_mm"] == pytest.approx(
+        np.linalg.norm(two.rig.mirror.center - np.array([-1.9, -8.6, 284.3])), abs=1e-12)
+    assert "Two-step calibration" in (run.out_dir / "report.md").read_text()
